@@ -106,3 +106,31 @@ def test_expert_action_is_the_nearest_discrete_velocity():
     v = np.array([[1.0, 0.0], [0.5, 0.0], [0.0, 0.0]])
     a = expert_action(v, heading, np.ones(3))
     assert a.tolist() == [2, 6, 9]
+
+
+@pytest.mark.parametrize("path", sorted(__import__("pathlib").Path(__file__).parent.parent.glob("configs/*.toml")),
+                         ids=lambda p: p.name)
+def test_shipped_configs_load(path):
+    cfg = TrainConfig.load(path)
+    if cfg.init_checkpoint:
+        assert (path.parent.parent / cfg.init_checkpoint).is_file(), cfg.init_checkpoint
+
+
+def test_unknown_curriculum_is_refused(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('curriculum = "hardest"\n')
+    with pytest.raises(UserError, match="curriculum must be one of mixed, dense"):
+        TrainConfig.load(bad)
+
+
+def test_dense_curriculum_draws_the_dense_table():
+    from dmca.training.curriculum import PHASE1, PHASE2_DENSE, training_batch
+
+    batch = training_batch(500, 64, 3, phase1_iters=0, max_agents=24, curriculum="dense")
+    big = batch[64 // 4:]  # the first quarter stays phase-1-sized
+    allowed = {(name, n) for name, ns, _, _ in PHASE2_DENSE for n in ns}
+    assert all((s.name.split("-")[0], len(s.starts)) in allowed for s in big)
+    circles = [s for s in big if s.name.startswith("circle")]
+    assert circles and all(len(s.starts) >= 6 for s in circles)
+    assert all(len(s.starts) <= max(n for _, ns, _, _ in PHASE1 for n in ns) for s in batch[: 64 // 4])
+    assert training_batch(500, 64, 3, 0, 24, curriculum="dense")[20].name == batch[20].name  # reproducible

@@ -79,6 +79,8 @@ class TrainConfig:
     """Iterations with at most 4 agents (paper: simple scenarios first)."""
     phase2_max_agents: int = 20
     """Largest training episode in phase 2."""
+    curriculum: str = "mixed"
+    """Phase-2 scenario table: 'mixed' (paper: all scenarios) or 'dense' (weighted to dense circles, swaps)."""
     train_scenario: str = ""
     """If set ('NAME', 'NAME:N' or 'NAME:N:KEY=V'), every training/imitation episode is this scenario."""
     # -- validation ------------------------------------------------------------------------------------
@@ -112,6 +114,10 @@ class TrainConfig:
             if not isinstance(value, want) or (want is int and isinstance(value, bool)):
                 raise UserError(f"config {p}: {key} must be {want.__name__}, got {value!r}")
         cfg = TrainConfig(**data)
+        from dmca.training.curriculum import CURRICULA
+
+        if cfg.curriculum not in CURRICULA:
+            raise UserError(f"config {p}: curriculum must be one of {', '.join(CURRICULA)}, got {cfg.curriculum!r}")
         if cfg.encoder not in ("attention", "lstm"):
             raise UserError(f"config {p}: encoder must be 'attention' or 'lstm', got {cfg.encoder!r}")
         return cfg

@@ -23,6 +23,20 @@ PHASE2 = [
     ("formation", (9,), (None,), 0.25),
     ("group_swap", (12,), (None,), 0.25),
 ]
+# Fine-tuning table: the dense symmetric layouts where the first stage failed (circle r = 0.5 with 10+ agents,
+# swaps) get most of the weight; the rest stays in so earlier skills are not forgotten.
+PHASE2_DENSE = [
+    ("circle", (10, 12, 16, 20, 24), (0.5,), 3.0),
+    ("circle", (6, 10, 20), (0.2,), 0.75),
+    ("swap", (6, 8, 10, 14, 20, 24), (0.5,), 3.0),
+    ("random", (8, 12, 16, 20), (None,), 1.0),
+    ("obstacle_swap", (8,), (None,), 0.25),
+    ("selcomm_random", (8, 16), (None,), 0.25),
+    ("formation", (9,), (None,), 0.25),
+    ("group_swap", (12,), (None,), 0.25),
+]
+CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE}
+
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
     ("random", (2, 3, 4, 6, 8, 10, 12), (None,), 3.0),
@@ -65,8 +79,9 @@ def _fixed(spec: str, rng: np.random.Generator, count: int) -> list[Scenario]:
 
 
 def training_batch(iteration: int, count: int, seed: int, phase1_iters: int, max_agents: int,
-                   fixed: str = "") -> list[Scenario]:
-    """The episodes of one PPO iteration (``fixed``: only that scenario, see TrainConfig.train_scenario)."""
+                   fixed: str = "", curriculum: str = "mixed") -> list[Scenario]:
+    """The episodes of one PPO iteration (``fixed``: only that scenario, see TrainConfig.train_scenario;
+    ``curriculum``: which phase-2 table, a key of ``CURRICULA``)."""
     rng = np.random.default_rng([seed, iteration, 1])
     if fixed:
         return _fixed(fixed, rng, count)
@@ -74,7 +89,7 @@ def training_batch(iteration: int, count: int, seed: int, phase1_iters: int, max
         return _draw(PHASE1, rng, count)
     # Keep a quarter of small episodes so phase-1 skills are not forgotten.
     small = count // 4
-    return _draw(PHASE1, rng, small) + _draw(PHASE2, rng, count - small, max_agents)
+    return _draw(PHASE1, rng, small) + _draw(CURRICULA[curriculum], rng, count - small, max_agents)
 
 
 def imitation_batch(count: int, seed: int, fixed: str = "") -> list[Scenario]:

@@ -208,7 +208,7 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
             break
         phase = 1 if it < cfg.phase1_iters else 2
         scen = training_batch(it, cfg.episodes_per_iter, cfg.seed, cfg.phase1_iters, cfg.phase2_max_agents,
-                              cfg.train_scenario)
+                              cfg.train_scenario, cfg.curriculum)
         tr = time.time()
         samples, st = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen)
         tu = time.time()
