@@ -5,7 +5,9 @@ For each N (default 10, 30, 50; circle scenario, the DMCA policy):
 * lockstep: per-decision latency (features + link selection + intent queries + policy) p50 / p99 as the
   agents report it, the policy-only part, and lockstep ticks per second (the world's loop wall time);
 * realtime at ``--rate`` Hz (default 10): deadline misses (a robot's command for a tick not in by the next
-  tick) and the same latencies;
+  tick) and the same latencies, with the robots' decisions staggered over the first half of the tick as
+  ``dmca launch`` does (``--stagger-ms``; 0 makes every robot decide the moment its sense arrives), and the
+  age of each command when the world receives it (sense sent -> command in);
 * memory: RSS and PSS of every agent process and of the world (``/proc/PID/smaps_rollup``), sampled mid-run.
 
 Prints one JSON document. Usage::
@@ -26,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from dmca.deploy.launch import Fleet, agent_args, default_model
+from dmca.deploy.launch import STAGGER_FRACTION, Fleet, agent_args, default_model, stagger_phases
 
 
 def smaps(pid: int) -> dict[str, float] | None:
@@ -44,8 +46,11 @@ def smaps(pid: int) -> dict[str, float] | None:
 
 
 def one_run(
-    n: int, mode: str, ticks: int, comm: str, model: str, rate: float, timeout: float
+    n: int, mode: str, ticks: int, comm: str, model: str, rate: float, timeout: float,
+    stagger_ms: float | None = None,
 ) -> dict[str, Any]:
+    if stagger_ms is None:  # the same default as dmca launch
+        stagger_ms = STAGGER_FRACTION * 1e3 / rate if mode == "realtime" else 0.0
     tmp = Path(tempfile.mkdtemp(prefix=f"bench-rt-{n}-{mode}-"))
     fleet = Fleet(tmp, fleet=f"bench-{n}-{mode}", echo_world=False)
     t0 = time.monotonic()
@@ -56,8 +61,9 @@ def one_run(
              "--rate", f"{rate:g}", "--max-steps", str(ticks), "--progress-every", "5",
              "--startup-timeout", str(timeout), "--deadline-ms", "5000"],
         )  # fmt: skip
-        for i in range(n):
-            fleet.start_agent(i, agent_args("dmca", comm, model, 50.0))
+        for i, phase in enumerate(stagger_phases(n, stagger_ms)):
+            extra = ["--phase-ms", f"{phase:.3f}"] if phase > 0 else []
+            fleet.start_agent(i, agent_args("dmca", comm, model, 50.0, extra))
         while not fleet.ready.is_set():
             if fleet.world is not None and fleet.world.poll() is not None:
                 raise RuntimeError("world exited: " + "\n".join(fleet.world_lines[-10:]))
@@ -94,7 +100,9 @@ def one_run(
         "comm": s["comm"],
         "ticks": s["ticks"],
         "startup_s": round(startup_s, 1),
+        "stagger_ms": stagger_ms,
         "decision_ms": {k: s["decision_ms"][k] for k in ("p50", "p99", "max")},
+        "cmd_age_ms": s.get("cmd_age_ms"),
         "policy_ms": s["compute_ms"],
         "ticks_per_s": s["ticks_per_s"],
         "deadline_misses": s["deadline_misses"],
@@ -117,17 +125,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--modes", nargs="+", default=["lockstep", "realtime"])
     ap.add_argument("--timeout", type=float, default=600.0, help="per run, seconds")
+    ap.add_argument("--stagger-ms", type=float, nargs="+", default=[None],
+                    help="realtime decision stagger(s), ms (default: dmca launch's, half the period)")
     a = ap.parse_args(argv)
     model = a.model or default_model()
     results = []
     for n in a.agents:
         for mode in a.modes:
-            try:
-                r = one_run(n, mode, a.ticks, a.comm, model, a.rate, a.timeout)
-            except Exception as e:  # report what could not be run, keep going
-                r = {"n_agents": n, "mode": mode, "error": str(e)[-500:]}
-            print(json.dumps(r), file=sys.stderr, flush=True)
-            results.append(r)
+            for stagger in a.stagger_ms if mode == "realtime" else [None]:
+                try:
+                    r = one_run(n, mode, a.ticks, a.comm, model, a.rate, a.timeout, stagger)
+                except Exception as e:  # report what could not be run, keep going
+                    r = {"n_agents": n, "mode": mode, "stagger_ms": stagger, "error": str(e)[-500:]}
+                print(json.dumps(r), file=sys.stderr, flush=True)
+                results.append(r)
     doc = {
         "bench": "runtime",
         "machine": {"cpus": __import__("os").cpu_count(), "python": platform.python_version(),

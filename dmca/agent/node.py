@@ -70,6 +70,7 @@ class NodeConfig:
     query_timeout_s: float = 0.05
     reply_wait_s: float | None = None
     reply_delay_s: float = 0.0
+    phase_s: float = 0.0
     lease_ms: int | None = None
     seed: int = 0
     threads: int = 1
@@ -227,6 +228,7 @@ class AgentNode:
         self.policy.reset(cfg.seed if cfg.policy == "dmca" else cfg.seed * 100_003 + cfg.id)
         self._cond = threading.Condition()
         self._latest: Any = None
+        self._latest_at = 0.0  # monotonic arrival time of self._latest
         self._mission: Any = None
         self._peers: set[int] = set()
         self._last_tick = -1
@@ -265,6 +267,7 @@ class AgentNode:
         with self._cond:
             if self._latest is None or s.tick > self._latest.tick:
                 self._latest = s
+                self._latest_at = time.monotonic()
                 self._cond.notify_all()
 
     def _tick_update(self, tick: int, heading: float) -> None:
@@ -525,7 +528,14 @@ class AgentNode:
                 if self._latest is None or self._latest.tick <= self._last_tick:
                     self._cond.wait(0.1)
                     continue
-                s = self._latest
+                s, arrived = self._latest, self._latest_at
+            if self.cfg.phase_s > 0.0:
+                # A fleet whose senses arrive together would otherwise decide all at once and queue for the
+                # CPU and for each other's endpoints; this robot starts its decision at its own phase.
+                if stop.wait(max(arrived + self.cfg.phase_s - time.monotonic(), 0.0)):
+                    break
+                with self._cond:
+                    s = self._latest  # a newer tick may have come while waiting: decide on the newest
             self._last_tick = s.tick
             if not s.active or self._mission is None:
                 continue
@@ -700,6 +710,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
     p.add_argument("--models-dir", default=None, help="folder of model cards (default: the repo's models/)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    p.add_argument(
+        "--phase-ms", type=float, default=0.0, metavar="MS",
+        help="--sensing world: start each decision MS after the tick's sense arrives (staggers a fleet; 0)",
+    )  # fmt: skip
     p.add_argument("--debug-reply-delay-ms", type=float, default=0.0, help=argparse.SUPPRESS)
     g = p.add_argument_group("robot-side sensing (--sensing peers: no world process)")
     g.add_argument(
@@ -748,7 +762,11 @@ def _parse_xy(text: str, flag: str) -> tuple[float, float]:
 
 
 def config_from_args(args: argparse.Namespace) -> NodeConfig:
+    if not 0.0 <= args.phase_ms < 10_000.0:
+        raise UserError(f"--phase-ms must be in [0, 10000), got {args.phase_ms:g}")
     given = [k for k in _PEER_ONLY if getattr(args, k, None) not in (None, [])]
+    if args.sensing != "world" and args.phase_ms > 0.0:
+        raise UserError("--phase-ms is for --sensing world (peers mode decides on its own clock)")
     if args.sensing == "world" and given:
         raise UserError(f"{_PEER_ONLY[given[0]]} is for --sensing peers")
     for k in given:
@@ -772,6 +790,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
         query_timeout_s=args.query_timeout_ms / 1e3,
         reply_wait_s=None if args.reply_wait_ms is None else args.reply_wait_ms / 1e3,
         reply_delay_s=max(args.debug_reply_delay_ms, 0.0) / 1e3,
+        phase_s=args.phase_ms / 1e3,
         lease_ms=args.lease_ms,
         seed=args.seed,
         threads=args.threads,

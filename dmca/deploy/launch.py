@@ -216,6 +216,16 @@ def _signal_group(p: subprocess.Popen[bytes], sig: int) -> None:
         pass
 
 
+STAGGER_FRACTION = 0.5
+"""Realtime default: decisions are spread over this fraction of the tick period, leaving the rest for the
+last robot's decision and its command's trip to the world."""
+
+
+def stagger_phases(n: int, stagger_ms: float) -> list[float]:
+    """Decision phase of each of ``n`` robots, ms: evenly spread over ``[0, stagger_ms)``."""
+    return [stagger_ms * i / n for i in range(n)]
+
+
 def agent_args(
     policy: str, comm: str, model: str | None, query_timeout_ms: float, extra: Sequence[str] = ()
 ) -> list[str]:
@@ -250,6 +260,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", default="lockstep", choices=("lockstep", "realtime"))
     p.add_argument("--rate", type=float, default=10.0, help="realtime tick rate, Hz")
     p.add_argument("--deadline-ms", type=float, default=2000.0, help="lockstep command deadline, ms")
+    p.add_argument(
+        "--stagger-ms", type=float, default=None, metavar="MS",
+        help="spread the robots' decisions over the first MS of each tick, robot i at i*MS/N "
+        f"(default: realtime {STAGGER_FRACTION:g} of the period, lockstep 0)",
+    )  # fmt: skip
     p.add_argument("--query-timeout-ms", type=float, default=50.0, help="intent query timeout, ms")
     p.add_argument("--fleet", default="demo", help="fleet name")
     p.add_argument("--out", required=True, help="output folder")
@@ -274,6 +289,13 @@ def run(args: argparse.Namespace) -> int:
 
     if args.agents is not None and args.agents < 1:
         raise UserError("--agents must be >= 1")
+    if args.rate <= 0:
+        raise UserError(f"--rate must be > 0 Hz, got {args.rate:g}")
+    stagger = args.stagger_ms
+    if stagger is None:
+        stagger = STAGGER_FRACTION * 1e3 / args.rate if args.mode == "realtime" else 0.0
+    if not 0.0 <= stagger < 10_000.0:
+        raise UserError(f"--stagger-ms must be in [0, 10000), got {stagger:g}")
     n = args.agents
     if n is None:
         from dmca.sim_world.world_node import load_scenario_arg
@@ -330,8 +352,9 @@ def run(args: argparse.Namespace) -> int:
         )
         fleet.start_world(wargs, connect=args.connect)
         aargs = agent_args(args.policy, args.comm, model, args.query_timeout_ms)
-        for i in range(n):
-            fleet.start_agent(i, aargs, connect=args.connect)
+        for i, phase in enumerate(stagger_phases(n, stagger)):
+            extra = ["--phase-ms", f"{phase:.3f}"] if phase > 0 else []
+            fleet.start_agent(i, [*aargs, *extra], connect=args.connect)
         while True:
             try:
                 rc = fleet.wait_world(timeout=0.5)
@@ -358,6 +381,10 @@ def run(args: argparse.Namespace) -> int:
             f"{s['ticks']} ticks, decision p50 {_ms(s['decision_ms']['p50'])} "
             f"p99 {_ms(s['decision_ms']['p99'])}"
         )
+        if args.mode == "realtime" and s.get("cmd_age_ms", {}).get("n"):
+            age = s["cmd_age_ms"]
+            print(f"[launch] realtime: decisions staggered over {stagger:g} ms; command age at the world p50 "
+                  f"{_ms(age['p50'])} p99 {_ms(age['p99'])}; {s['deadline_misses']} deadline misses")
         print(f"[launch] {comm_cost_line(s)}")
         print(f"[launch] report: {out / 'comm_cost.md'}")
     elif rc == 0:

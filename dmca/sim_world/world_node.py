@@ -95,6 +95,8 @@ class WorldNode:
         self.misses: list[np.ndarray] = []
         self.late_cmds = 0
         self.world_overruns = 0
+        self._sense_sent_at: dict[int, float] = {}  # tick -> monotonic time its senses went out
+        self.cmd_age_ms: list[float] = []  # sense sent -> command received, commands of the current tick
         self._stats_lock = threading.Lock()
 
     # -- callbacks ---------------------------------------------------------------------------------------
@@ -120,6 +122,8 @@ class WorldNode:
                 return  # a duplicate
             if cmd.tick < self.tick:
                 self.late_cmds += 1
+            elif cmd.tick in self._sense_sent_at:
+                self.cmd_age_ms.append((time.monotonic() - self._sense_sent_at[cmd.tick]) * 1e3)
             self._cmds.setdefault(cmd.tick, {})[cmd.id] = cmd
             prev = self._latest_cmd.get(cmd.id)
             if prev is None or cmd.tick >= prev.tick:
@@ -354,6 +358,8 @@ class WorldNode:
             with self._cond:
                 self.tick = k
             deciding = self._deciding()
+            with self._cond:
+                self._sense_sent_at = {k: time.monotonic()}
             self._publish_senses()
             if args.mode == "lockstep":
                 cmds = self._collect_lockstep(k, deciding)
@@ -439,6 +445,7 @@ class WorldNode:
             "agents_lost": len(lost),
             "lost_ids": sorted(lost),
             "decision_ms": dec,
+            "cmd_age_ms": _percentiles(self.cmd_age_ms),
             "compute_ms": self.acc.compute_summary(),
             "cross_check": self.acc.cross_check(lost),
             "dropped": {"world": self.drops.counts, "agents": dropped_agents},
@@ -564,6 +571,15 @@ def session_config(args: argparse.Namespace) -> Any:
         )  # fmt: skip
     except ValueError as e:
         raise UserError(str(e)) from None
+
+
+def _percentiles(xs: list[float]) -> dict[str, float | None]:
+    """p50 / p99 / max of a list of milliseconds (None when empty)."""
+    if not xs:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    a = np.asarray(xs, dtype=np.float64)
+    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
+            "n": int(a.size)}
 
 
 def _say(*parts: Any, **kw: Any) -> None:

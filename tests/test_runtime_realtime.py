@@ -1,0 +1,58 @@
+"""Realtime mode with staggered decisions (real processes, real Zenoh on loopback): every robot starts its
+decision at its own phase after its sense arrives, and the world measures each command's age."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from dmca.deploy.launch import Fleet, agent_args, default_model, stagger_phases
+from tests.test_runtime_faults import QUERY_TIMEOUT_MS, finish
+
+pytestmark = [pytest.mark.timeout(240), pytest.mark.slow]
+
+
+def test_stagger_phases_spread_evenly():
+    assert stagger_phases(4, 50.0) == [0.0, 12.5, 25.0, 37.5]
+    assert stagger_phases(3, 0.0) == [0.0, 0.0, 0.0]
+
+
+def test_phase_delays_the_command_and_the_world_measures_its_age(tmp_path: Path):
+    n, phase_ms, period_ms = 4, 120.0, 250.0
+    fleet = Fleet(tmp_path, fleet="rt-phase", echo_world=False)
+    fleet.start_world(
+        ["--scenario", "circle", "--agents", str(n), "--out", str(tmp_path), "--mode", "realtime", "--rate",
+         f"{1e3 / period_ms:g}", "--max-steps", "12", "--progress-every", "0", "--startup-timeout", "120"],
+    )  # fmt: skip
+    for i in range(n):  # robot 3 decides 120 ms after its sense; the others at once
+        extra = ["--phase-ms", f"{phase_ms:g}"] if i == 3 else []
+        fleet.start_agent(i, agent_args("dmca", "distance:6", default_model(), QUERY_TIMEOUT_MS, extra))
+    s = finish(fleet)
+    age = s["cmd_age_ms"]
+    assert age["n"] > 0
+    assert age["max"] >= phase_ms  # robot 3's commands are at least its phase old
+    assert age["p50"] < phase_ms  # three robots of four answer at once
+    assert s["rate_hz"] == pytest.approx(4.0)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["agent", "--id", "0", "--phase-ms", "-5"], "--phase-ms must be in [0, 10000)"),
+        (["agent", "--id", "0", "--sensing", "peers", "--odom", "sim", "--phase-ms", "10"],
+         "--phase-ms is for --sensing world"),
+        (["launch", "--scenario", "circle", "--agents", "2", "--out", "OUT", "--stagger-ms", "-1"],
+         "--stagger-ms must be in [0, 10000)"),
+        (["launch", "--scenario", "circle", "--agents", "2", "--out", "OUT", "--rate", "0"], "--rate must be > 0"),
+    ],
+)
+def test_bad_phase_or_stagger_is_one_line_exit_2(tmp_path: Path, argv: list[str], message: str):
+    argv = [str(tmp_path / "out") if a == "OUT" else a for a in argv]
+    r = subprocess.run([sys.executable, "-m", "dmca.deploy.cli", *argv], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and message in lines[0], r.stderr
