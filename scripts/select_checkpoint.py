@@ -1,0 +1,89 @@
+"""Model selection on held-out trials: score training checkpoints on a selection set and name the best.
+
+The trainer's in-loop validation (14 episodes, trials 100-101) is noisy: its success swings by +-0.1 between
+neighbouring checkpoints. This scores every checkpoint given on a larger set of its own (trials 300-301,
+disjoint from validation and from the reported trials 0-19): circle r = 0.5 and swap at N = 4 ... 30, dense
+circle r = 0.2 and random. Score = mean over cells of (success - collision). Results are cached per file in
+the output JSON, so it can be re-run as new checkpoints appear.
+
+Usage: .venv/bin/python scripts/select_checkpoint.py --out runs/selection.json CKPT [CKPT ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dmca.sim_world.scenarios import build
+from dmca.training.model import load_checkpoint
+from dmca.training.rollout import evaluate_greedy
+
+TRIALS = (300, 301)
+CELLS = ([("circle", n, 0.5) for n in (4, 6, 10, 20, 30)] + [("swap", n, 0.5) for n in (4, 6, 10, 20, 30)]
+         + [("circle", n, 0.2) for n in (20, 30)] + [("random", n, None) for n in (10, 20)])
+
+
+def score(path: Path) -> dict:
+    net, meta = load_checkpoint(path)
+    cells = {}
+    for name, n, r in CELLS:
+        kw = {"n": n} if r is None else {"n": n, "radius": r}
+        v = evaluate_greedy(net, [build(name, trial=t, **kw) for t in TRIALS])
+        cells[f"{name}:{n}:{r}"] = {k: v[k] for k in ("success_rate", "collision_rate", "links_per_agent_step")}
+    sc = float(np.mean([c["success_rate"] - c["collision_rate"] for c in cells.values()]))
+    links = float(np.mean([c["links_per_agent_step"] for c in cells.values()]))
+    return {"iteration": meta.get("iteration"), "score": sc, "links_per_agent_step": links, "cells": cells}
+
+
+def plot(done: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs: dict[str, list[tuple[int, float]]] = {}
+    for p, r in done.items():
+        runs.setdefault(Path(p).name.split(".")[0], []).append((int(r["iteration"] or 0), r["score"]))
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for name, pts in sorted(runs.items()):
+        pts.sort()
+        ax.plot([x for x, _ in pts], [y for _, y in pts], "o-" if len(pts) > 1 else "s", label=name, ms=4)
+    ax.set_xlabel("PPO iteration of the run")
+    ax.set_ylabel("selection score (mean SR - CR)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("checkpoints", nargs="+")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--plot", default=None, help="also plot score against iteration per run (PNG)")
+    a = ap.parse_args()
+    torch.set_num_threads(1)
+    out = Path(a.out)
+    done = json.loads(out.read_text()) if out.is_file() else {}
+    for p in a.checkpoints:
+        if p in done:
+            continue
+        done[p] = score(Path(p))
+        out.write_text(json.dumps(done, indent=1))
+        print(f"{p}: iteration {done[p]['iteration']} score {done[p]['score']:.3f} "
+              f"links {done[p]['links_per_agent_step']:.2f}", file=sys.stderr, flush=True)
+    if a.plot:
+        plot(done, Path(a.plot))
+    best = max(done, key=lambda k: done[k]["score"])
+    print(f"best: {best} (iteration {done[best]['iteration']}, score {done[best]['score']:.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
