@@ -87,6 +87,18 @@ def test_resume_continues_the_log(tmp_path):
     assert torch.load(run / "last.pt", weights_only=False)["iteration"] == 3
 
 
+def test_wall_time_stop_skips_no_iteration(tmp_path):
+    cfg = _small(tmp_path, bc_episodes=0, iterations=2)
+    run = train(cfg)
+    cfg.wall_time_h, cfg.iterations = 1e-9, 5  # the budget is already spent: stop before iteration 2
+    train(cfg, resume=True)
+    assert torch.load(run / "last.pt", weights_only=False)["iteration"] == 2
+    cfg.wall_time_h = 1.0
+    train(cfg, resume=True)
+    rows = list(csv.DictReader(open(run / "log.csv")))
+    assert [int(r["iteration"]) for r in rows] == [0, 1, 2, 3, 4]
+
+
 def test_bad_config_is_one_line_exit_2(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text('lr = "fast"\n')

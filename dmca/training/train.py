@@ -201,7 +201,7 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
                     "net_config": net.config.to_dict(), "train_config": cfg.to_dict()}, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
 
-    it = start_iter
+    done = start_iter  # iterations completed (the next one to run on resume)
     for it in range(start_iter, end_iter):
         if (time.time() - t0 + wall_before) > cfg.wall_time_h * 3600:
             log("wall-time budget reached")
@@ -234,11 +234,12 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
         csv_file.flush()
         bar.update(it + 1, f"ret {st.mean_return:+.2f} succ {st.success_rate:.2f} "
                            f"coll {st.collision_rate:.2f} links {st.links_per_agent_step:.2f}")
-        if (it + 1) % cfg.checkpoint_every == 0:
-            save(ckpt_path, it + 1)
-    save(ckpt_path, it + 1 if end_iter > start_iter else start_iter)
+        done = it + 1
+        if done % cfg.checkpoint_every == 0:
+            save(ckpt_path, done)
+    save(ckpt_path, done)
     if not best_path.exists():
-        save(best_path, it + 1)
+        save(best_path, done)
     csv_file.close()
     text_log.close()
     return run
