@@ -1,16 +1,18 @@
 #!/usr/bin/env bash
 # Export the best checkpoints of the training runs to models/, keep their logs, and plot the training curves.
 # Usage: scripts/ship_models.sh [RUNS_DIR]   (default runs/)
-# Each entry is RUN:MODEL: the run directory under RUNS_DIR and the name it ships as in models/.
+# Each entry is RUN:MODEL[:CHECKPOINT]: the run directory under RUNS_DIR, the name it ships as in models/, and
+# the checkpoint exported (default RUN/best.pt; e.g. the one scripts/select_checkpoint.py chose).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 runs=${1:-runs}
 py=.venv/bin/python
 mkdir -p models/checkpoints docs/results/training
 for entry in ${SHIP:-dmca-s2:dmca dmca-lc-s2:dmca-lc ga3c:ga3c}; do
-  run=${entry%%:*} name=${entry##*:}
-  [ -f "$runs/$run/best.pt" ] || { echo "skip $name: no $runs/$run/best.pt"; continue; }
-  $py -m dmca.deploy.cli export --checkpoint "$runs/$run/best.pt" --out models --name "$name"
+  IFS=: read -r run name ckpt <<< "$entry"
+  ckpt=${ckpt:-$runs/$run/best.pt}
+  [ -f "$ckpt" ] || { echo "skip $name: no $ckpt"; continue; }
+  $py -m dmca.deploy.cli export --checkpoint "$ckpt" --out models --name "$name"
   cp "$runs/$run/log.csv" "docs/results/training/$name.log.csv"
   cp "$runs/$run/train.log" "docs/results/training/$name.train.log"
   cp "$runs/$run/config.json" "docs/results/training/$name.config.json"
