@@ -48,7 +48,12 @@ def plot(done: dict, path: Path) -> None:
 
     runs: dict[str, list[tuple[int, float]]] = {}
     for p, r in done.items():
-        runs.setdefault(Path(p).name.split(".")[0], []).append((int(r["iteration"] or 0), r["score"]))
+        if Path(p).name == "best.pt":
+            continue  # the trainer's pick is one of the snapshots already plotted
+        name = Path(p).name.split(".")[0]
+        if "stage1" in Path(p).name:
+            name += " stage 1 (start of stage 2)"
+        runs.setdefault(name, []).append((int(r["iteration"] or 0), r["score"]))
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for name, pts in sorted(runs.items()):
         pts.sort()
