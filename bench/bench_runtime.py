@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from dmca.deploy.launch import STAGGER_FRACTION, Fleet, agent_args, default_model, stagger_phases
+from dmca.deploy.launch import STAGGER_FRACTION, Fleet, agent_args, default_model, phase_args
 
 
 def smaps(pid: int) -> dict[str, float] | None:
@@ -61,8 +61,7 @@ def one_run(
              "--rate", f"{rate:g}", "--max-steps", str(ticks), "--progress-every", "5",
              "--startup-timeout", str(timeout), "--deadline-ms", "5000"],
         )  # fmt: skip
-        for i, phase in enumerate(stagger_phases(n, stagger_ms)):
-            extra = ["--phase-ms", f"{phase:.3f}"] if phase > 0 else []
+        for i, extra in enumerate(phase_args(n, stagger_ms)):
             fleet.start_agent(i, agent_args("dmca", comm, model, 50.0, extra))
         while not fleet.ready.is_set():
             if fleet.world is not None and fleet.world.poll() is not None:

@@ -226,6 +226,11 @@ def stagger_phases(n: int, stagger_ms: float) -> list[float]:
     return [stagger_ms * i / n for i in range(n)]
 
 
+def phase_args(n: int, stagger_ms: float) -> list[list[str]]:
+    """The ``dmca agent`` arguments that give each of ``n`` robots its phase of :func:`stagger_phases`."""
+    return [["--phase-ms", f"{ph:.3f}"] if ph > 0 else [] for ph in stagger_phases(n, stagger_ms)]
+
+
 def agent_args(
     policy: str, comm: str, model: str | None, query_timeout_ms: float, extra: Sequence[str] = ()
 ) -> list[str]:
@@ -352,8 +357,7 @@ def run(args: argparse.Namespace) -> int:
         )
         fleet.start_world(wargs, connect=args.connect)
         aargs = agent_args(args.policy, args.comm, model, args.query_timeout_ms)
-        for i, phase in enumerate(stagger_phases(n, stagger)):
-            extra = ["--phase-ms", f"{phase:.3f}"] if phase > 0 else []
+        for i, extra in enumerate(phase_args(n, stagger)):
             fleet.start_agent(i, [*aargs, *extra], connect=args.connect)
         while True:
             try:
@@ -396,4 +400,4 @@ def _ms(x: float | None) -> str:
     return "–" if x is None else f"{x:.2f} ms"
 
 
-__all__ = ["Fleet", "CHILD_ENV", "agent_args", "add_arguments", "run", "default_model"]
+__all__ = ["Fleet", "CHILD_ENV", "agent_args", "add_arguments", "run", "default_model", "phase_args", "stagger_phases"]
