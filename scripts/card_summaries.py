@@ -10,8 +10,9 @@ import argparse
 import json
 from pathlib import Path
 
-GRIDS = ("circle_r0.5", "circle_r0.2", "swap", "random", "selcomm_random", "obstacle_swap", "group_swap",
-         "formation")
+from dmca.evaluation.reproduce import PLANS
+
+GRIDS = tuple(p.name for p in PLANS)
 KEEP = ("success_rate", "collision_rate", "time_to_goal")
 
 

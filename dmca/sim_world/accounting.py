@@ -59,6 +59,17 @@ def percentile(values: list[float] | np.ndarray, q: float) -> float | None:
     return float(np.percentile(a, q)) if a.size else None
 
 
+def latency_summary(values: list[float]) -> dict[str, float | None]:
+    """p50 / p99 / mean / max / count of a list of milliseconds (None when empty)."""
+    return {
+        "p50": percentile(values, 50),
+        "p99": percentile(values, 99),
+        "mean": float(np.mean(values)) if values else None,
+        "max": float(np.max(values)) if values else None,
+        "n": len(values),
+    }
+
+
 TELEMETRY = ("queries_sent", "replies_received", "queries_failed", "bytes_sent", "bytes_received")
 
 
@@ -199,13 +210,7 @@ class Accounting:
         }
 
     def decision_summary(self) -> dict[str, float | None]:
-        return {
-            "p50": percentile(self.decision_ms, 50),
-            "p99": percentile(self.decision_ms, 99),
-            "mean": float(np.mean(self.decision_ms)) if self.decision_ms else None,
-            "max": float(np.max(self.decision_ms)) if self.decision_ms else None,
-            "n": len(self.decision_ms),
-        }
+        return latency_summary(self.decision_ms)
 
     def compute_summary(self) -> dict[str, float | None]:
         return {"p50": percentile(self.compute_ms, 50), "p99": percentile(self.compute_ms, 99)}

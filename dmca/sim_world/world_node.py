@@ -390,6 +390,7 @@ class WorldNode:
 
     # -- outputs -----------------------------------------------------------------------------------------
     def summary(self, interrupted: bool) -> dict[str, Any]:
+        from dmca.sim_world.accounting import latency_summary
         from dmca.sim_world.metrics import trial_metrics
 
         rec = self.engine.records()[0]
@@ -445,7 +446,7 @@ class WorldNode:
             "agents_lost": len(lost),
             "lost_ids": sorted(lost),
             "decision_ms": dec,
-            "cmd_age_ms": _percentiles(self.cmd_age_ms),
+            "cmd_age_ms": latency_summary(self.cmd_age_ms),
             "compute_ms": self.acc.compute_summary(),
             "cross_check": self.acc.cross_check(lost),
             "dropped": {"world": self.drops.counts, "agents": dropped_agents},
@@ -571,15 +572,6 @@ def session_config(args: argparse.Namespace) -> Any:
         )  # fmt: skip
     except ValueError as e:
         raise UserError(str(e)) from None
-
-
-def _percentiles(xs: list[float]) -> dict[str, float | None]:
-    """p50 / p99 / max of a list of milliseconds (None when empty)."""
-    if not xs:
-        return {"p50": None, "p99": None, "max": None, "n": 0}
-    a = np.asarray(xs, dtype=np.float64)
-    return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max()),
-            "n": int(a.size)}
 
 
 def _say(*parts: Any, **kw: Any) -> None:
