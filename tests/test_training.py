@@ -146,3 +146,35 @@ def test_dense_curriculum_draws_the_dense_table():
     assert circles and all(len(s.starts) >= 6 for s in circles)
     assert all(len(s.starts) <= max(n for _, ns, _, _ in PHASE1 for n in ns) for s in batch[: 64 // 4])
     assert training_batch(500, 64, 3, 0, 24, curriculum="dense")[20].name == batch[20].name  # reproducible
+
+
+def test_link_cost_lowers_link_probability_with_either_credit():
+    """lambda_comm > 0 must push p_link below what the same updates give without a cost, whether each link's
+    own cost is credited exactly (the default) or through the sampled return."""
+    from dmca.training.train import ppo_update
+
+    def p_link_after(lam: float, exact: bool) -> float:
+        cfg = TrainConfig(nav_layers=[32, 32], lambda_comm=lam, exact_link_cost=exact, lr=1e-3, epochs=4,
+                          minibatch=128, entropy_coef=0.0, link_entropy_coef=0.0)
+        net = make_net(cfg)
+        s, _ = rollout(net, [build("circle", n=6, trial=0)], 40, 0.99, 0.95, lam, torch.Generator().manual_seed(0))
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        gen = torch.Generator().manual_seed(1)
+        for _ in range(3):
+            ppo_update(net, opt, s, cfg, gen)
+        with torch.no_grad():
+            p = torch.softmax(net.link_logits(s.cand), -1)[..., 1]
+        return float(p[s.cand_mask].mean())
+
+    free = p_link_after(0.0, True)
+    assert p_link_after(0.01, True) < free - 0.02
+    assert p_link_after(0.01, False) < free - 0.02
+
+
+def test_stage3_curriculum_reaches_thirty_agents():
+    from dmca.training.curriculum import PHASE3, training_batch
+
+    batch = training_batch(7, 256, 3, phase1_iters=0, max_agents=30, curriculum="stage3")
+    names = {s.name.split("-")[0] for s in batch}
+    assert {name for name, *_ in PHASE3} <= names
+    assert max(len(s.starts) for s in batch if s.name.startswith("swap")) == 30

@@ -36,6 +36,9 @@ class TrainConfig:
     """Start from this checkpoint's weights (e.g. DMCA-LC continues DMCA); empty: fresh init + warm start."""
     lambda_comm: float = 0.0
     """Reward per link made, subtracted each step (paper: 0 for DMCA, 1e-4 for DMCA-LC)."""
+    exact_link_cost: bool = True
+    """Credit each link's own cost by its exact gradient (lambda_comm x sum of p_link) instead of through the
+    sampled return, where at 1e-4 it drowns in the navigation return's noise; same objective, less variance."""
     # -- imitation warm start --------------------------------------------------------------------------
     bc_episodes: int = 384
     """ORCA episodes collected for behaviour cloning (0 skips the warm start)."""

@@ -35,7 +35,21 @@ PHASE2_DENSE = [
     ("formation", (9,), (None,), 0.25),
     ("group_swap", (12,), (None,), 0.25),
 ]
-CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE}
+# Third stage: the dense table still holds the most weight and now reaches 30 agents (circle and swap at
+# N = 30 were the cells left failing), and random crowds, SelComm and group swap, which the dense table had
+# weighted down and which regressed, come back; small circles stay in for time to goal at N = 4 and 6.
+PHASE3 = [
+    ("circle", (4, 6), (0.5,), 1.0),
+    ("circle", (10, 16, 20, 24, 30), (0.5,), 3.0),
+    ("circle", (10, 20, 30), (0.2,), 0.5),
+    ("swap", (10, 14, 20, 24, 30), (0.5,), 3.0),
+    ("random", (8, 12, 16, 20, 24, 30), (None,), 1.5),
+    ("selcomm_random", (8, 16, 24), (None,), 0.5),
+    ("group_swap", (12,), (None,), 0.5),
+    ("obstacle_swap", (8,), (None,), 0.25),
+    ("formation", (9,), (None,), 0.25),
+]
+CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [

@@ -61,7 +61,14 @@ def make_net(cfg: TrainConfig) -> DMCANet:
 
 def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainConfig,
                gen: torch.Generator) -> dict:
-    adv = (s.adv - s.adv.mean()) / (s.adv.std() + 1e-8)
+    raw = s.adv
+    exact = cfg.exact_link_cost and cfg.lambda_comm > 0.0 and net.config.communicate
+    if exact:
+        # The immediate link cost leaves the score-function advantage and enters as its exact gradient
+        # below (see TrainConfig.exact_link_cost); later steps' link costs stay in the return.
+        raw = raw + cfg.lambda_comm * (s.links & s.cand_mask).sum(-1).float()
+    sigma = raw.std() + 1e-8
+    adv = (raw - raw.mean()) / sigma
     n = len(s)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0}
     count = 0
@@ -75,16 +82,22 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
             logp = logp_all.gather(-1, b.action[:, None]).squeeze(-1)
             ent = -(logp_all.exp() * logp_all).sum(-1).mean()
             link_ent = torch.zeros(())
+            link_cost = torch.zeros(())
             if net.config.communicate:
                 ll = net.link_logits(b.cand)
                 logp = logp + link_logp(ll, b.links, b.cand_mask)
                 lpl = torch.log_softmax(ll, -1)
                 link_ent = (-(lpl.exp() * lpl).sum(-1) * b.cand_mask.float()).sum(-1).mean()
+                if exact:
+                    # d/dp of the expected immediate cost lambda * sum_j p_j, on the advantages' scale.
+                    link_cost = (lpl[..., 1].exp() * b.cand_mask.float()).sum(-1).mean()
             ratio = torch.exp(logp - b.logp)
             a = adv[idx]
             pg = -torch.min(ratio * a, torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * a).mean()
             vl = 0.5 * ((value - b.ret) ** 2).mean()
             loss = pg + cfg.value_coef * vl - cfg.entropy_coef * ent - cfg.link_entropy_coef * link_ent
+            if exact:
+                loss = loss + (cfg.lambda_comm / sigma) * link_cost
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
