@@ -24,16 +24,18 @@ from dmca.training.model import load_checkpoint
 from dmca.training.rollout import evaluate_greedy
 
 TRIALS = (300, 301)
+STAGE3_START = 130
+"""Stage 3 (configs/dmca-stage3.toml) starts from stage 2's iteration 130; its checkpoints plot after it."""
 CELLS = ([("circle", n, 0.5) for n in (4, 6, 10, 20, 30)] + [("swap", n, 0.5) for n in (4, 6, 10, 20, 30)]
          + [("circle", n, 0.2) for n in (20, 30)] + [("random", n, None) for n in (10, 20)])
 
 
-def score(path: Path) -> dict:
+def score(path: Path, trials: tuple[int, ...] = TRIALS) -> dict:
     net, meta = load_checkpoint(path)
     cells = {}
     for name, n, r in CELLS:
         kw = {"n": n} if r is None else {"n": n, "radius": r}
-        v = evaluate_greedy(net, [build(name, trial=t, **kw) for t in TRIALS])
+        v = evaluate_greedy(net, [build(name, trial=t, **kw) for t in trials])
         cells[f"{name}:{n}:{r}"] = {k: v[k] for k in ("success_rate", "collision_rate", "links_per_agent_step")}
     sc = float(np.mean([c["success_rate"] - c["collision_rate"] for c in cells.values()]))
     links = float(np.mean([c["links_per_agent_step"] for c in cells.values()]))
@@ -51,14 +53,21 @@ def plot(done: dict, path: Path) -> None:
         if Path(p).name == "best.pt":
             continue  # the trainer's pick is one of the snapshots already plotted
         name = Path(p).name.split(".")[0]
+        it = int(r["iteration"] or 0)
         if "stage1" in Path(p).name:
             name += " stage 1 (start of stage 2)"
-        runs.setdefault(name, []).append((int(r["iteration"] or 0), r["score"]))
-    fig, ax = plt.subplots(figsize=(7, 3.5))
+            it = 0
+        if name.endswith("-s3"):
+            name += f" (from stage 2 iteration {STAGE3_START})"
+            it += STAGE3_START
+        if Path(p).parent.name == "soups":
+            name += ", weight average"
+        runs.setdefault(name, []).append((it, r["score"]))
+    fig, ax = plt.subplots(figsize=(8, 4))
     for name, pts in sorted(runs.items()):
         pts.sort()
         ax.plot([x for x, _ in pts], [y for _, y in pts], "o-" if len(pts) > 1 else "s", label=name, ms=4)
-    ax.set_xlabel("PPO iteration of the run")
+    ax.set_xlabel("PPO iterations since the start of stage 2")
     ax.set_ylabel("selection score (mean SR - CR)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -72,14 +81,28 @@ def main() -> int:
     ap.add_argument("checkpoints", nargs="+")
     ap.add_argument("--out", required=True)
     ap.add_argument("--plot", default=None, help="also plot score against iteration per run (PNG)")
+    ap.add_argument("--trials", default=None,
+                    help="FIRST-LAST trial range instead of 300-301, for a second, larger round on the finalists "
+                         "(keep it clear of 0-19, reported, and 100-101, validation)")
     a = ap.parse_args()
+    trials = TRIALS
+    if a.trials:
+        first, _, last = a.trials.partition("-")
+        try:
+            trials = tuple(range(int(first), int(last or first) + 1))
+        except ValueError:
+            trials = ()
+        if not trials or set(trials) & (set(range(20)) | {100, 101}):
+            print("select_checkpoint: --trials takes FIRST-LAST (e.g. 302-305), clear of the reported trials "
+                  "0-19 and validation's 100-101", file=sys.stderr)
+            return 2
     torch.set_num_threads(1)
     out = Path(a.out)
     done = json.loads(out.read_text()) if out.is_file() else {}
     for p in a.checkpoints:
         if p in done:
             continue
-        done[p] = score(Path(p))
+        done[p] = score(Path(p), trials)
         out.write_text(json.dumps(done, indent=1))
         print(f"{p}: iteration {done[p]['iteration']} score {done[p]['score']:.3f} "
               f"links {done[p]['links_per_agent_step']:.2f}", file=sys.stderr, flush=True)

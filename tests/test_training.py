@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -75,6 +76,17 @@ def test_links_reach_the_network_only_when_selected():
     assert torch.all(s.comm[unlinked] == 0)
     assert torch.all(s.comm[s.links].abs().sum(-1) > 0)
     assert not torch.any(s.links & ~s.cand_mask)
+
+
+def test_snapshots_are_kept_when_asked(tmp_path):
+    cfg = _small(tmp_path, bc_episodes=0, iterations=4, checkpoint_every=2, keep_snapshots=True)
+    run = train(cfg)
+    snaps = sorted(p.name for p in (run / "snapshots").glob("*.pt"))
+    assert snaps == ["it0002.pt", "it0004.pt"]
+    a = torch.load(run / "snapshots" / "it0004.pt", weights_only=False)
+    b = torch.load(run / "last.pt", weights_only=False)
+    assert a["iteration"] == b["iteration"] == 4
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in b["model"])
 
 
 def test_resume_continues_the_log(tmp_path):
@@ -178,3 +190,20 @@ def test_stage3_curriculum_reaches_thirty_agents():
     names = {s.name.split("-")[0] for s in batch}
     assert {name for name, *_ in PHASE3} <= names
     assert max(len(s.starts) for s in batch if s.name.startswith("swap")) == 30
+
+
+def test_average_checkpoints_is_the_mean_of_the_weights(tmp_path):
+    cfg = _small(tmp_path, bc_episodes=0, iterations=2, checkpoint_every=1, keep_snapshots=True)
+    run = train(cfg)
+    snaps = [run / "snapshots" / "it0001.pt", run / "snapshots" / "it0002.pt"]
+    script = str(Path(__file__).resolve().parents[1] / "scripts" / "average_checkpoints.py")
+    out = tmp_path / "avg.pt"
+    subprocess.run([sys.executable, script, "--out", str(out), *map(str, snaps)], check=True, capture_output=True)
+    a, b = (torch.load(p, weights_only=False)["model"] for p in snaps)
+    avg = torch.load(out, weights_only=False)
+    assert avg["averaged_iterations"] == [1, 2]
+    key = next(k for k in a if a[k].is_floating_point() and not torch.equal(a[k], b[k]))
+    assert torch.allclose(avg["model"][key], (a[key] + b[key]) / 2, atol=1e-6)
+    bad = subprocess.run([sys.executable, script, "--out", str(out), str(tmp_path / "nope.pt")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such checkpoint" in bad.stderr

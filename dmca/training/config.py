@@ -83,7 +83,8 @@ class TrainConfig:
     phase2_max_agents: int = 20
     """Largest training episode in phase 2."""
     curriculum: str = "mixed"
-    """Phase-2 scenario table: 'mixed' (paper: all scenarios) or 'dense' (weighted to dense circles, swaps)."""
+    """Phase-2 scenario table: 'mixed' (paper: all scenarios) or 'dense' (weighted to dense circles, swaps) or
+    'stage3' (dense up to 30 agents, random crowds, SelComm and group swap back in)."""
     train_scenario: str = ""
     """If set ('NAME', 'NAME:N' or 'NAME:N:KEY=V'), every training/imitation episode is this scenario."""
     # -- validation ------------------------------------------------------------------------------------
@@ -91,6 +92,8 @@ class TrainConfig:
     """Iterations between validations on the fixed scenario set (best checkpoint kept)."""
     checkpoint_every: int = 5
     """Iterations between resumable checkpoints."""
+    keep_snapshots: bool = False
+    """Also keep the weights at every checkpoint as RUN/snapshots/itNNNN.pt (5 MB each), for model selection."""
     extra: dict = field(default_factory=dict)
     """Free-form notes carried into the model card."""
 

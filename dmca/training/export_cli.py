@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -49,8 +50,10 @@ def _card_extra_from_metadata(meta: dict[str, Any]) -> dict[str, Any]:
         training["wall_time_s"] = float(wall)
     if "iteration" in meta:
         training["iteration"] = int(meta["iteration"])
-    if "best" in meta:
+    if meta.get("best") is not None and math.isfinite(float(meta["best"])):
         training["best_validation_score"] = float(meta["best"])
+    if meta.get("averaged_iterations"):  # a weight average (scripts/average_checkpoints.py)
+        training["averaged_iterations"] = [int(i) for i in meta["averaged_iterations"]]
     extra["training"] = training
     if meta.get("evaluation") is not None:
         extra["evaluation"] = meta["evaluation"]

@@ -214,6 +214,7 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
                     "net_config": net.config.to_dict(), "train_config": cfg.to_dict()}, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
 
+    snap_dir = run / "snapshots"  # for scripts/select_checkpoint.py and scripts/average_checkpoints.py
     done = start_iter  # iterations completed (the next one to run on resume)
     for it in range(start_iter, end_iter):
         if (time.time() - t0 + wall_before) > cfg.wall_time_h * 3600:
@@ -250,6 +251,11 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
         done = it + 1
         if done % cfg.checkpoint_every == 0:
             save(ckpt_path, done)
+            if cfg.keep_snapshots:
+                snap_dir.mkdir(exist_ok=True)
+                torch.save({"model": net.state_dict(), "iteration": done, "best": best,
+                            "wall_s": wall_before + time.time() - t0, "net_config": net.config.to_dict(),
+                            "train_config": cfg.to_dict()}, snap_dir / f"it{done:04d}.pt")
     save(ckpt_path, done)
     if not best_path.exists():
         save(best_path, done)
