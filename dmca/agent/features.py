@@ -87,8 +87,11 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     key = np.where(seen, edge, np.inf)
     # Every sensed slot, nearest first (stable: ties keep the sensing order).
     order = np.argsort(key, axis=1, kind="stable")
-    seen_s = np.take_along_axis(seen, order, axis=1)
-    g = lambda a: np.take_along_axis(a, order if a.ndim == 2 else order[..., None], axis=1)  # noqa: E731
+    # Row-wise gathers by plain fancy indexing: np.take_along_axis costs ~10 us of Python per call, and one
+    # decision makes ten of them.
+    rows = np.arange(A)[:, None]
+    g = lambda a: a[rows, order]  # noqa: E731
+    seen_s = g(seen)
     p_rel = _rotate(g(rel), c[:, None], s[:, None])
     v_rel = _rotate(g(obs.nb_vel), c[:, None], s[:, None])
     r_j = g(obs.nb_radius)
@@ -119,10 +122,9 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     is_cand = seen_s & g(obs.nb_is_agent) & (centre_s <= spec.neighbor_radius)
     # Stable partition: candidate slots first, in their (nearest-first) order.
     corder = np.argsort(~is_cand, axis=1, kind="stable")[:, : spec.k_comm]
-    cand_mask = np.take_along_axis(is_cand, corder, axis=1)
-    cand = np.take_along_axis(all_feat, corder[..., None], axis=1)
-    cand = np.where(cand_mask[..., None], cand, 0.0)
-    ids = np.take_along_axis(g(obs.nb_id), corder, axis=1)
+    cand_mask = is_cand[rows, corder]
+    cand = np.where(cand_mask[..., None], all_feat[rows, corder], 0.0)
+    ids = g(obs.nb_id)[rows, corder]
     cand_ids = np.where(cand_mask, ids, -1).astype(np.int64)
     if cand.shape[1] < spec.k_comm:  # fewer sensed slots than candidate slots
         pad = spec.k_comm - cand.shape[1]
