@@ -208,10 +208,12 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
     end_iter = cfg.iterations if max_iterations is None else min(cfg.iterations, start_iter + max_iterations)
     bar = Progress(end_iter, "ppo")
 
-    def save(path: Path, it: int) -> None:
-        torch.save({"model": net.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                    "iteration": it, "best": best, "wall_s": wall_before + time.time() - t0,
-                    "net_config": net.config.to_dict(), "train_config": cfg.to_dict()}, path.with_suffix(".tmp"))
+    def save(path: Path, it: int, resumable: bool = True) -> None:
+        ck = {"model": net.state_dict(), "iteration": it, "best": best, "wall_s": wall_before + time.time() - t0,
+              "net_config": net.config.to_dict(), "train_config": cfg.to_dict()}
+        if resumable:
+            ck.update(optimizer=opt.state_dict(), generator=gen.get_state())
+        torch.save(ck, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
 
     snap_dir = run / "snapshots"  # for scripts/select_checkpoint.py and scripts/average_checkpoints.py
@@ -253,9 +255,7 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
             save(ckpt_path, done)
             if cfg.keep_snapshots:
                 snap_dir.mkdir(exist_ok=True)
-                torch.save({"model": net.state_dict(), "iteration": done, "best": best,
-                            "wall_s": wall_before + time.time() - t0, "net_config": net.config.to_dict(),
-                            "train_config": cfg.to_dict()}, snap_dir / f"it{done:04d}.pt")
+                save(snap_dir / f"it{done:04d}.pt", done, resumable=False)
     save(ckpt_path, done)
     if not best_path.exists():
         save(best_path, done)
