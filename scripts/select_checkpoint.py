@@ -39,7 +39,8 @@ def score(path: Path, trials: tuple[int, ...] = TRIALS) -> dict:
         cells[f"{name}:{n}:{r}"] = {k: v[k] for k in ("success_rate", "collision_rate", "links_per_agent_step")}
     sc = float(np.mean([c["success_rate"] - c["collision_rate"] for c in cells.values()]))
     links = float(np.mean([c["links_per_agent_step"] for c in cells.values()]))
-    return {"iteration": meta.get("iteration"), "score": sc, "links_per_agent_step": links, "cells": cells}
+    return {"iteration": meta.get("iteration"), "score": sc, "links_per_agent_step": links, "trials": list(trials),
+            "cells": cells}
 
 
 def plot(done: dict, path: Path) -> None:
@@ -100,8 +101,8 @@ def main() -> int:
     out = Path(a.out)
     done = json.loads(out.read_text()) if out.is_file() else {}
     for p in a.checkpoints:
-        if p in done:
-            continue
+        if p in done and done[p].get("trials", list(TRIALS)) == list(trials):
+            continue  # cached, on the same trials (entries without "trials" predate --trials: 300-301)
         done[p] = score(Path(p), trials)
         out.write_text(json.dumps(done, indent=1))
         print(f"{p}: iteration {done[p]['iteration']} score {done[p]['score']:.3f} "
