@@ -243,7 +243,9 @@ def test_launcher_leaves_no_orphans(tmp_path: Path, sig: int):
     name = f"orphans-{int(sig)}-{os.getpid()}"
     argv = [sys.executable, "-m", "dmca.deploy.cli", "launch", "--scenario", "circle", "--agents", "3",
             "--policy", "dmca", "--model", default_model(), "--comm", "none", "--max-steps", "100000",
-            "--fleet", name, "--out", str(tmp_path), "--progress-every", "20"]  # fmt: skip
+            "--fleet", name, "--out", str(tmp_path), "--progress-every", "5",
+            # realtime at 5 Hz: the 3-robot circle needs over 20 s, so the signal lands mid-run on any machine
+            "--mode", "realtime", "--rate", "5"]  # fmt: skip
     p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         t0 = time.monotonic()

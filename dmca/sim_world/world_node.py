@@ -91,6 +91,8 @@ class WorldNode:
         self.lost_step = np.full(self.n, -1, dtype=np.int64)
         self.started = False
         self.stop = threading.Event()
+        # Set by SIGINT/SIGTERM: a run whose agents die of the same signal still reports itself interrupted.
+        self.signalled = False
         self.tick = 0
         self.misses: list[np.ndarray] = []
         self.late_cmds = 0
@@ -541,7 +543,7 @@ class WorldNode:
             _say(f"[world] {self.n} robots ready; {args.mode} run of {self.scenario.name}", flush=True)
             poller.start()
             self.loop()
-            interrupted = self.stop.is_set()
+            interrupted = self.stop.is_set() or self.signalled
             time.sleep(args.final_wait_ms / 1e3)
             self.stop.set()
             poller.join(timeout=2.0)
@@ -698,6 +700,7 @@ def run(args: argparse.Namespace) -> int:
     node = WorldNode(args)
 
     def _handler(signum: int, frame: Any) -> None:
+        node.signalled = True
         node.stop.set()
 
     for sig in (signal.SIGINT, signal.SIGTERM):
