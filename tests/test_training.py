@@ -207,3 +207,28 @@ def test_average_checkpoints_is_the_mean_of_the_weights(tmp_path):
     bad = subprocess.run([sys.executable, script, "--out", str(out), str(tmp_path / "nope.pt")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such checkpoint" in bad.stderr
+
+
+def test_target_kl_stops_the_update_early_and_bounds_the_step():
+    """With a KL target the update stops once a minibatch has left the trust region, so it takes fewer steps
+    and the policy moves less than the same update without one."""
+    from dmca.training.train import ppo_update
+
+    def update(target_kl: float) -> tuple[dict, float]:
+        cfg = TrainConfig(nav_layers=[32, 32], lr=3e-4, epochs=6, minibatch=64, target_kl=target_kl)
+        torch.manual_seed(0)
+        net = make_net(cfg)
+        s, _ = rollout(net, [build("circle", n=6, trial=0)], 40, 0.99, 0.95, 0.0, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            before = torch.log_softmax(net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float())[0], -1)
+        out = ppo_update(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), s, cfg, torch.Generator().manual_seed(1))
+        with torch.no_grad():
+            after = torch.log_softmax(net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float())[0], -1)
+        kl = float((before.exp() * (before - after)).sum(-1).mean())
+        return out, kl
+
+    free, kl_free = update(0.0)
+    bounded, kl_bounded = update(1e-3)
+    assert free["update_epochs"] == pytest.approx(6.0)
+    assert 0 < bounded["update_epochs"] < 6.0
+    assert kl_bounded < kl_free

@@ -65,6 +65,8 @@ class TrainConfig:
     """GAE lambda."""
     clip: float = 0.2
     """PPO ratio clip."""
+    target_kl: float = 0.0
+    """Stop a PPO update once a minibatch's KL(old || new) exceeds 1.5x this (0: off; e.g. 0.01)."""
     epochs: int = 3
     """Passes over each rollout."""
     minibatch: int = 2048

@@ -2,7 +2,7 @@
 
 * ``NAME.links.onnx``: ``cand (B, C, 7) float32 -> p_link (B, C)``.
 * ``NAME.policy.onnx``: ``ego (B, 4), obs (B, 1+K, 7), obs_mask (B, 1+K) bool, comm (B, C, 10),
-  comm_mask (B, C) float32 -> logits (B, 11), value (B,)``.
+  comm_mask (B, C) float32 (0 or 1) -> logits (B, 11), value (B,)``.
 * ``NAME.json``: the model card (feature spec, sizes, training recipe, evaluation summary, sha256 of files).
 
 Both graphs take raw features (normalisation is inside), have a dynamic batch axis, opset 18, and hold their
@@ -70,10 +70,49 @@ class _LinksGraph(nn.Module):
         return self.net.p_link(cand)
 
 
+class _PackedLSTM(nn.Module):
+    """An unrolled masked ``LSTMCell`` (:func:`dmca.training.model._unrolled_lstm`) recast for inference.
+
+    With 0/1 weights the unrolled cell is an LSTM over the present steps only, in order. Here the present
+    steps are moved to the front (stable) and one ``nn.LSTM`` runs over all of them, which exports as a
+    single ONNX ``LSTM`` node instead of ~20 small nodes per step (about half the policy graph's time at
+    batch 1, notes/onnx.md); the hidden state after the last present step is picked out. The export's
+    parity check compares this against the training network itself.
+    """
+
+    def __init__(self, cell: nn.LSTMCell):
+        super().__init__()
+        self.hidden = cell.hidden_size
+        self.lstm = nn.LSTM(cell.input_size, cell.hidden_size)
+        with torch.no_grad():  # LSTMCell and LSTM share the gate layout (i, f, g, o)
+            self.lstm.weight_ih_l0.copy_(cell.weight_ih)
+            self.lstm.weight_hh_l0.copy_(cell.weight_hh)
+            self.lstm.bias_ih_l0.copy_(cell.bias_ih)
+            self.lstm.bias_hh_l0.copy_(cell.bias_hh)
+
+    def forward(self, x: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+        """(B, T, D) steps in LSTM order, (B, T) bool -> (B, hidden) h after the last present step (0 if none)."""
+        T = x.shape[1]
+        key = torch.arange(T, device=x.device)[None, :] + T * (~present).to(torch.int64)
+        order = torch.argsort(key, dim=1)  # present steps first, each group in its original order
+        xs = torch.gather(x, 1, order[..., None].expand(-1, -1, x.shape[2]))
+        y, _ = self.lstm(xs.transpose(0, 1))  # (T, B, hidden)
+        n = present.to(torch.int64).sum(1)
+        last = (n - 1).clamp(min=0)
+        h = torch.gather(y.transpose(0, 1), 1, last[:, None, None].expand(-1, 1, self.hidden)).squeeze(1)
+        return h * (n > 0).to(h.dtype)[:, None]
+
+
 class _PolicyGraph(nn.Module):
+    """``DMCANet.forward`` for inference: masks are 0/1 (a link was made and answered, or not), so each
+    masked LSTM runs as :class:`_PackedLSTM`; everything else is the network's own code."""
+
     def __init__(self, net: DMCANet):
         super().__init__()
         self.net = net
+        cfg = net.config
+        self.obs_lstm = _PackedLSTM(net.obs_lstm) if cfg.encoder == "lstm" else None
+        self.comm_lstm = _PackedLSTM(net.comm_lstm) if cfg.communicate else None
 
     def forward(
         self,
@@ -83,7 +122,18 @@ class _PolicyGraph(nn.Module):
         comm: torch.Tensor,
         comm_mask: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.net(ego, obs, obs_mask, comm, comm_mask)
+        net = self.net
+        if self.obs_lstm is None:
+            e_o = net.encode_obs(obs, obs_mask)
+        else:  # neighbours farthest first, nearest last, as in DMCANet.encode_obs
+            x = (obs[:, 1:] - net.obs_offset) / net.obs_scale
+            e_o = self.obs_lstm(x.flip(1), obs_mask[:, 1:].flip(1))
+        parts = [(ego - net.ego_offset) / net.ego_scale, e_o]
+        if self.comm_lstm is not None:  # slots nearest first in, nearest last into the LSTM, as in aggregate
+            x = (comm - net.comm_offset) / net.comm_scale
+            parts.append(self.comm_lstm(x.flip(1), comm_mask.flip(1) > 0.5))
+        z = net.nav(torch.cat(parts, dim=-1))
+        return net.policy_head(z), net.value_head(z).squeeze(-1)
 
 
 def random_inputs(

@@ -34,7 +34,8 @@ from dmca.training.rollout import Samples, evaluate_greedy, link_logp, rollout
 
 LOG_FIELDS = ["iteration", "phase", "wall_s", "agent_steps", "rollout_s", "update_s", "mean_return",
               "success_rate", "collision_rate", "links_per_agent_step", "steps_to_goal", "policy_loss",
-              "value_loss", "entropy", "val_success", "val_collision", "val_makespan", "val_links"]
+              "value_loss", "entropy", "val_success", "val_collision", "val_makespan", "val_links", "approx_kl",
+              "update_epochs"]
 
 
 class Progress:
@@ -72,7 +73,11 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
     n = len(s)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0}
     count = 0
+    kl_sum, kl_n, epochs_run, stopped = 0.0, 0, 0.0, False
+    batches = max(math.ceil(n / cfg.minibatch), 1)
     for _ in range(cfg.epochs):
+        if stopped:
+            break
         perm = torch.randperm(n, generator=gen)
         for start in range(0, n, cfg.minibatch):
             idx = perm[start : start + cfg.minibatch]
@@ -91,7 +96,16 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
                 if exact:
                     # d/dp of the expected immediate cost lambda * sum_j p_j, on the advantages' scale.
                     link_cost = (lpl[..., 1].exp() * b.cand_mask.float()).sum(-1).mean()
-            ratio = torch.exp(logp - b.logp)
+            log_ratio = logp - b.logp
+            ratio = torch.exp(log_ratio)
+            with torch.no_grad():  # the low-variance estimator E[(r - 1) - log r] of KL(old || new)
+                kl = float(((ratio - 1) - log_ratio).mean())
+            kl_sum, kl_n = kl_sum + kl, kl_n + 1
+            if cfg.target_kl > 0 and kl > 1.5 * cfg.target_kl:
+                # this minibatch shows the policy already left the trust region: stop before stepping further
+                stopped = True
+                break
+            epochs_run += 1 / batches
             a = adv[idx]
             pg = -torch.min(ratio * a, torch.clamp(ratio, 1 - cfg.clip, 1 + cfg.clip) * a).mean()
             vl = 0.5 * ((value - b.ret) ** 2).mean()
@@ -106,7 +120,10 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
             stats["value_loss"] += float(vl.detach())
             stats["entropy"] += float(ent.detach())
             count += 1
-    return {k: v / max(count, 1) for k, v in stats.items()}
+    out = {k: v / max(count, 1) for k, v in stats.items()}
+    out["approx_kl"] = kl_sum / max(kl_n, 1)
+    out["update_epochs"] = epochs_run  # fraction of cfg.epochs' minibatch steps taken, in epochs
+    return out
 
 
 def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> None:
@@ -199,8 +216,12 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
             warm_start(net, cfg, gen, log)
             opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     new_log = not log_path.exists()
+    fields = LOG_FIELDS
+    if not new_log:  # a run resumed from an older version keeps its log's columns
+        with open(log_path, newline="") as f:
+            fields = next(csv.reader(f), None) or LOG_FIELDS
     csv_file = open(log_path, "a", newline="")
-    writer = csv.DictWriter(csv_file, fieldnames=LOG_FIELDS)
+    writer = csv.DictWriter(csv_file, fieldnames=fields, extrasaction="ignore")
     if new_log:
         writer.writeheader()
     t0 = time.time()
