@@ -232,3 +232,21 @@ def test_target_kl_stops_the_update_early_and_bounds_the_step():
     assert free["update_epochs"] == pytest.approx(6.0)
     assert 0 < bounded["update_epochs"] < 6.0
     assert kl_bounded < kl_free
+
+
+def test_progress_eta_respects_the_wall_time_budget_and_resume(capsys):
+    import re
+    import time
+
+    from dmca.training.train import Progress
+
+    def eta(bar: Progress, done: int) -> float:
+        bar.update(done)
+        return float(re.findall(r"eta\s+(\d+)s", capsys.readouterr().err)[-1])
+
+    bar = Progress(2000, "ppo", deadline_s=30.0)
+    time.sleep(0.05)
+    assert eta(bar, 1) <= 30  # 1999 iterations to go at ~20/s would be ~100 s; the budget ends in 30
+    resumed = Progress(100, "ppo", start=90)
+    time.sleep(0.2)
+    assert 1 <= eta(resumed, 91) <= 3  # 9 more at the pace of this process (~0.2 s each), not 90 done in 0.2 s

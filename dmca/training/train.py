@@ -41,14 +41,20 @@ LOG_FIELDS = ["iteration", "phase", "wall_s", "agent_steps", "rollout_s", "updat
 class Progress:
     """A one-line progress bar on stderr."""
 
-    def __init__(self, total: int, label: str):
-        self.total, self.label, self.t0 = total, label, time.time()
+    def __init__(self, total: int, label: str, start: int = 0, deadline_s: float | None = None):
+        """``start``: items already done before this process (a resumed run); ``deadline_s``: seconds from now
+        after which the work stops anyway (a wall-time budget), so the ETA never runs past it."""
+        self.total, self.label, self.start, self.t0 = total, label, start, time.time()
+        self.deadline_s = deadline_s
 
     def update(self, done: int, note: str = "") -> None:
         frac = done / max(self.total, 1)
         bar = "#" * int(30 * frac)
         el = time.time() - self.t0
-        eta = el / frac - el if frac > 0 else 0.0
+        rate = (done - self.start) / el if el > 0 else 0.0
+        eta = (self.total - done) / rate if rate > 0 else 0.0
+        if self.deadline_s is not None:
+            eta = max(min(eta, self.deadline_s - el), 0.0)
         sys.stderr.write(f"\r{self.label} [{bar:<30}] {done}/{self.total} {el:6.0f}s eta {eta:6.0f}s {note}   ")
         sys.stderr.flush()
         if done >= self.total:
@@ -227,7 +233,7 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
     t0 = time.time()
     val_scen = validation_set()
     end_iter = cfg.iterations if max_iterations is None else min(cfg.iterations, start_iter + max_iterations)
-    bar = Progress(end_iter, "ppo")
+    bar = Progress(end_iter, "ppo", start=start_iter, deadline_s=cfg.wall_time_h * 3600 - wall_before)
 
     def save(path: Path, it: int, resumable: bool = True) -> None:
         ck = {"model": net.state_dict(), "iteration": it, "best": best, "wall_s": wall_before + time.time() - t0,
