@@ -64,12 +64,6 @@ class Features:
     """(A,) world-frame angle of the ego x-axis (towards the goal)."""
 
 
-def _rotate(v: np.ndarray, c: np.ndarray, s: np.ndarray) -> np.ndarray:
-    """Rotate world-frame vectors (..., 2) by -theta, with c = cos theta, s = sin theta broadcastable."""
-    x, y = v[..., 0], v[..., 1]
-    return np.stack([c * x + s * y, -s * x + c * y], axis=-1)
-
-
 def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Features:
     """Ego-frame features for every row of ``obs`` (vectorised, no per-agent loop)."""
     A = obs.n
@@ -78,7 +72,8 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     # At the goal the direction is undefined; the heading is the natural x-axis then.
     theta = np.where(dist > 1e-9, np.arctan2(to_goal[:, 1], to_goal[:, 0]), obs.heading)
     c, s = np.cos(theta), np.sin(theta)
-    ego = np.stack([dist, obs.v_pref, wrap_angle(obs.heading - theta), obs.radius], axis=-1)
+    ego = np.empty((A, EGO_DIM))
+    ego[:, 0], ego[:, 1], ego[:, 2], ego[:, 3] = dist, obs.v_pref, wrap_angle(obs.heading - theta), obs.radius
 
     rel = obs.nb_pos - obs.pos[:, None, :]
     centre = np.hypot(rel[..., 0], rel[..., 1])
@@ -92,30 +87,33 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     rows = np.arange(A)[:, None]
     g = lambda a: a[rows, order]  # noqa: E731
     seen_s = g(seen)
-    p_rel = _rotate(g(rel), c[:, None], s[:, None])
-    v_rel = _rotate(g(obs.nb_vel), c[:, None], s[:, None])
+    # Filled column by column into preallocated arrays: each np.stack / np.concatenate costs ~5 us of
+    # Python at one agent, more than the arithmetic (same operations, bit-identical results).
+    cs, ss = c[:, None], s[:, None]
+    rel_s, vel_s = g(rel), g(obs.nb_vel)
     r_j = g(obs.nb_radius)
     r_i = obs.radius[:, None]
     centre_s = g(centre)
-    gap = centre_s - r_i - r_j
-    all_feat = np.concatenate(
-        [p_rel, v_rel, r_j[..., None], gap[..., None], (r_i + r_j)[..., None]], axis=-1
-    )
+    all_feat = np.empty(rel_s.shape[:2] + (OBS_DIM,))
+    all_feat[..., 0] = cs * rel_s[..., 0] + ss * rel_s[..., 1]  # p_rel, rotated into the ego frame
+    all_feat[..., 1] = -ss * rel_s[..., 0] + cs * rel_s[..., 1]
+    all_feat[..., 2] = cs * vel_s[..., 0] + ss * vel_s[..., 1]  # v_rel, ego frame
+    all_feat[..., 3] = -ss * vel_s[..., 0] + cs * vel_s[..., 1]
+    all_feat[..., 4] = r_j
+    all_feat[..., 5] = centre_s - r_i - r_j  # gap between the edges
+    all_feat[..., 6] = r_i + r_j
     all_feat = np.where(seen_s[..., None], all_feat, 0.0)
-    # The attention sequence keeps the k_obs nearest.
-    K = obs.k
-    nb_feat = all_feat[:, : spec.k_obs]
-    sel_seen = seen_s[:, : spec.k_obs]
-    if K < spec.k_obs:
-        pad = spec.k_obs - K
-        nb_feat = np.concatenate([nb_feat, np.zeros((A, pad, OBS_DIM))], axis=1)
-        sel_seen = np.concatenate([sel_seen, np.zeros((A, pad), dtype=bool)], axis=1)
-    own_v = _rotate(obs.vel, c, s)
-    ego_row = np.stack(
-        [np.zeros(A), np.zeros(A), own_v[:, 0], own_v[:, 1], obs.radius, np.zeros(A), 2 * obs.radius], axis=-1
-    )
-    seq = np.concatenate([ego_row[:, None, :], nb_feat], axis=1)
-    seq_mask = np.concatenate([np.ones((A, 1), dtype=bool), sel_seen], axis=1)
+    # The attention sequence: the ego row, then the k_obs nearest (zero-padded when fewer slots exist).
+    kept = min(obs.k, spec.k_obs)
+    seq = np.zeros((A, 1 + spec.k_obs, OBS_DIM))
+    seq[:, 0, 2] = c * obs.vel[:, 0] + s * obs.vel[:, 1]  # own velocity, ego frame
+    seq[:, 0, 3] = -s * obs.vel[:, 0] + c * obs.vel[:, 1]
+    seq[:, 0, 4] = obs.radius
+    seq[:, 0, 6] = 2 * obs.radius
+    seq[:, 1 : 1 + kept] = all_feat[:, :kept]
+    seq_mask = np.zeros((A, 1 + spec.k_obs), dtype=bool)
+    seq_mask[:, 0] = True
+    seq_mask[:, 1 : 1 + kept] = seen_s[:, :kept]
 
     # Candidates: the nearest k_comm agents among all sensed neighbours (not only the k_obs kept ones), within
     # neighbor_radius (centre distance); obstacles never (DESIGN §3).
@@ -143,11 +141,11 @@ def comm_states(obs: Observation, feat: Features, replies: IntentReplies, links:
     counts only if it was linked *and* answered. Unlinked slots are zero.
     """
     mask = links & replies.ok & feat.cand_mask
-    dg = np.hypot(*(replies.goal - obs.pos[:, None, :]).transpose(2, 0, 1))
-    extra = np.stack(
-        [dg, replies.v_pref - obs.v_pref[:, None], wrap_angle(replies.heading - obs.heading[:, None])],
-        axis=-1,
-    )
-    comm = np.concatenate([feat.cand, extra], axis=-1)
+    to_goal = replies.goal - obs.pos[:, None, :]
+    comm = np.empty(feat.cand.shape[:2] + (COMM_DIM,))  # filled in place, as in build_features
+    comm[..., :OBS_DIM] = feat.cand
+    comm[..., OBS_DIM] = np.hypot(to_goal[..., 0], to_goal[..., 1])
+    comm[..., OBS_DIM + 1] = replies.v_pref - obs.v_pref[:, None]
+    comm[..., OBS_DIM + 2] = wrap_angle(replies.heading - obs.heading[:, None])
     comm = np.where(mask[..., None], comm, 0.0)
     return comm, mask
