@@ -97,6 +97,12 @@ def main() -> int:
             print("select_checkpoint: --trials takes FIRST-LAST (e.g. 302-305), clear of the reported trials "
                   "0-19 and validation's 100-101", file=sys.stderr)
             return 2
+    missing = [p for p in a.checkpoints if not Path(p).is_file()]
+    if missing:
+        print(f"select_checkpoint: no checkpoint file {missing[0]}"
+              + (f" (and {len(missing) - 1} more)" if len(missing) > 1 else "")
+              + "; pass files written by dmca train (RUN/snapshots/itNNNN.pt, RUN/best.pt)", file=sys.stderr)
+        return 2
     torch.set_num_threads(1)
     out = Path(a.out)
     done = json.loads(out.read_text()) if out.is_file() else {}

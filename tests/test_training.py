@@ -250,3 +250,13 @@ def test_progress_eta_respects_the_wall_time_budget_and_resume(capsys):
     resumed = Progress(100, "ppo", start=90)
     time.sleep(0.2)
     assert 1 <= eta(resumed, 91) <= 3  # 9 more at the pace of this process (~0.2 s each), not 90 done in 0.2 s
+
+
+@pytest.mark.parametrize("extra", [["runs/no-such-run/it0005.pt"], ["--trials", "10-12", "x.pt"]])
+def test_select_checkpoint_refuses_bad_input_in_one_line(tmp_path, extra):
+    script = Path(__file__).resolve().parents[1] / "scripts" / "select_checkpoint.py"
+    r = subprocess.run([sys.executable, str(script), "--out", str(tmp_path / "sel.json"), *extra],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+    assert not (tmp_path / "sel.json").exists()
