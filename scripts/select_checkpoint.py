@@ -50,25 +50,37 @@ def plot(done: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     runs: dict[str, list[tuple[int, float]]] = {}
+    refs: dict[str, float] = {}  # checkpoints outside a run (e.g. a run's starting point): horizontal lines
+    shifted = False
     for p, r in done.items():
-        if Path(p).name == "best.pt":
+        f = Path(p)
+        if f.name == "best.pt":
             continue  # the trainer's pick is one of the snapshots already plotted
-        name = Path(p).name.split(".")[0]
+        if f.parent.name == "snapshots":  # RUN/snapshots/itNNNN.pt
+            name = f.parent.parent.name
+        elif f.parent.name in ("snaps", "soups"):  # RUN.TIMESTAMP.pt copies and RUN.avg...pt averages
+            name = f.name.split(".")[0]
+        else:
+            refs[f.name] = r["score"]
+            continue
         it = int(r["iteration"] or 0)
-        if "stage1" in Path(p).name:
+        if "stage1" in f.name:
             name += " stage 1 (start of stage 2)"
             it = 0
         if name.endswith("-s3"):
             name += f" (from stage 2 iteration {STAGE3_START})"
             it += STAGE3_START
-        if Path(p).parent.name == "soups":
+            shifted = True
+        if f.parent.name == "soups":
             name += ", weight average"
         runs.setdefault(name, []).append((it, r["score"]))
     fig, ax = plt.subplots(figsize=(8, 4))
     for name, pts in sorted(runs.items()):
         pts.sort()
         ax.plot([x for x, _ in pts], [y for _, y in pts], "o-" if len(pts) > 1 else "s", label=name, ms=4)
-    ax.set_xlabel("PPO iterations since the start of stage 2")
+    for k, (name, y) in enumerate(sorted(refs.items())):
+        ax.axhline(y, ls="--", lw=1, color=f"C{(len(runs) + k) % 10}", label=name)
+    ax.set_xlabel("PPO iterations since the start of stage 2" if shifted else "PPO iteration of the run")
     ax.set_ylabel("selection score (mean SR - CR)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
