@@ -75,9 +75,9 @@ class _PackedLSTM(nn.Module):
 
     With 0/1 weights the unrolled cell is an LSTM over the present steps only, in order. Here the present
     steps are moved to the front (stable) and one ``nn.LSTM`` runs over all of them, which exports as a
-    single ONNX ``LSTM`` node instead of ~20 small nodes per step (about half the policy graph's time at
-    batch 1, notes/onnx.md); the hidden state after the last present step is picked out. The export's
-    parity check compares this against the training network itself.
+    single ONNX ``LSTM`` node instead of ~20 small nodes per step (the GA3C-style policy graph, 10 steps:
+    175 -> 104 us at batch 1, BENCHMARKS.md); the hidden state after the last present step is picked out.
+    The export's parity check compares this against the training network itself.
     """
 
     def __init__(self, cell: nn.LSTMCell):
