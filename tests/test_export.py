@@ -263,3 +263,17 @@ def test_checkpoint_roundtrip(tmp_path):
                 "train_config": {"seed": 9}, "iteration": 4}, tmp_path / "last.pt")
     net3, meta3 = load_checkpoint(tmp_path / "last.pt")
     assert net3.config == net.config and meta3["wall_s"] == 5.0 and meta3["iteration"] == 4
+
+
+def test_masked_lstms_export_as_one_lstm_node_each(exported, exported_lstm):
+    """The aggregation (and the GA3C-style encoder) run as ONNX LSTM nodes, not an unrolled cell of ~20 small
+    nodes per slot: the policy graph's size would otherwise grow with k_comm and k_obs."""
+    import onnx
+
+    def ops(path: Path) -> list[str]:
+        return [n.op_type for n in onnx.load(str(path)).graph.node]
+
+    dmca_ops = ops(exported[1].policy)
+    assert dmca_ops.count("LSTM") == 1 and "Sigmoid" not in dmca_ops and "Tanh" not in dmca_ops
+    ga3c_ops = ops(exported_lstm[1] / "ga3c.policy.onnx")
+    assert ga3c_ops.count("LSTM") == 1 and "Sigmoid" not in ga3c_ops
