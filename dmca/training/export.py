@@ -128,12 +128,11 @@ class _PolicyGraph(nn.Module):
         else:  # neighbours farthest first, nearest last, as in DMCANet.encode_obs
             x = (obs[:, 1:] - net.obs_offset) / net.obs_scale
             e_o = self.obs_lstm(x.flip(1), obs_mask[:, 1:].flip(1))
-        parts = [(ego - net.ego_offset) / net.ego_scale, e_o]
+        e_c = None
         if self.comm_lstm is not None:  # slots nearest first in, nearest last into the LSTM, as in aggregate
             x = (comm - net.comm_offset) / net.comm_scale
-            parts.append(self.comm_lstm(x.flip(1), comm_mask.flip(1) > 0.5))
-        z = net.nav(torch.cat(parts, dim=-1))
-        return net.policy_head(z), net.value_head(z).squeeze(-1)
+            e_c = self.comm_lstm(x.flip(1), comm_mask.flip(1) > 0.5)
+        return net.heads(ego, e_o, e_c)
 
 
 def random_inputs(

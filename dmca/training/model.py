@@ -221,10 +221,14 @@ class DMCANet(nn.Module):
         comm_weight: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (action logits (B, 11), value (B,)). ``comm`` is ignored when ``communicate`` is False."""
-        e_o = self.encode_obs(obs, obs_mask)
-        parts = [(ego - self.ego_offset) / self.ego_scale, e_o]
-        if self.config.communicate:
-            parts.append(self.aggregate(comm, comm_weight))
+        e_c = self.aggregate(comm, comm_weight) if self.config.communicate else None
+        return self.heads(ego, self.encode_obs(obs, obs_mask), e_c)
+
+    def heads(
+        self, ego: torch.Tensor, e_o: torch.Tensor, e_c: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Raw ego (B, 4), ``e_o`` and ``e_c`` (None without communication) -> (logits (B, 11), value (B,))."""
+        parts = [(ego - self.ego_offset) / self.ego_scale, e_o] + ([] if e_c is None else [e_c])
         z = self.nav(torch.cat(parts, dim=-1))
         return self.policy_head(z), self.value_head(z).squeeze(-1)
 
