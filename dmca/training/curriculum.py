@@ -49,7 +49,23 @@ PHASE3 = [
     ("obstacle_swap", (8,), (None,), 0.25),
     ("formation", (9,), (None,), 0.25),
 ]
-CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3}
+# Sixth stage: after stage 5 the cells left failing were swaps at N = 20 and 30 and the circle at N = 30, so
+# the 20-30-agent swaps and circles carry over half the weight; small circles stay for time to goal at N = 4
+# and 6, and the rest is kept at stage 3's level so it is not forgotten.
+PHASE6 = [
+    ("circle", (4, 6), (0.5,), 1.0),
+    ("circle", (10, 16), (0.5,), 1.0),
+    ("circle", (20, 24, 30), (0.5,), 2.5),
+    ("circle", (10, 20, 30), (0.2,), 0.5),
+    ("swap", (10, 14), (0.5,), 1.0),
+    ("swap", (20, 24, 30), (0.5,), 3.5),
+    ("random", (8, 12, 16, 20, 24, 30), (None,), 1.0),
+    ("selcomm_random", (8, 16, 24), (None,), 0.25),
+    ("group_swap", (12,), (None,), 0.5),
+    ("obstacle_swap", (8,), (None,), 0.25),
+    ("formation", (9,), (None,), 0.25),
+]
+CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
