@@ -183,13 +183,15 @@ def test_link_cost_lowers_link_probability_with_either_credit():
     assert p_link_after(0.01, False) < free - 0.02
 
 
-def test_stage3_curriculum_reaches_thirty_agents():
-    from dmca.training.curriculum import PHASE3, training_batch
+@pytest.mark.parametrize("curriculum", ["stage3", "stage6"])
+def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
+    from dmca.training.curriculum import CURRICULA, training_batch
 
-    batch = training_batch(7, 256, 3, phase1_iters=0, max_agents=30, curriculum="stage3")
+    batch = training_batch(7, 256, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
     names = {s.name.split("-")[0] for s in batch}
-    assert {name for name, *_ in PHASE3} <= names
+    assert {name for name, *_ in CURRICULA[curriculum]} <= names
     assert max(len(s.starts) for s in batch if s.name.startswith("swap")) == 30
+    assert max(len(s.starts) for s in batch if s.name.startswith("circle")) == 30
 
 
 def test_average_checkpoints_is_the_mean_of_the_weights(tmp_path):
