@@ -6,6 +6,10 @@ disjoint from validation and from the reported trials 0-19): circle r = 0.5 and 
 circle r = 0.2 and random. Score = mean over cells of (success - collision). Results are cached per file in
 the output JSON, so it can be re-run as new checkpoints appear.
 
+``--cells table4`` scores the small circles of the paper's Table 4 instead (r = 0.5, N = 2, 4, 6): a held-out
+replica of the links comparison in RESULTS.md (reported on trials 0-19), to compare the link rates of
+``dmca`` and ``dmca-lc`` candidates without looking at the reported trials.
+
 Usage: .venv/bin/python scripts/select_checkpoint.py --out runs/selection.json CKPT [CKPT ...]
 """
 
@@ -28,19 +32,20 @@ STAGE3_START = 130
 """Stage 3 (configs/dmca-stage3.toml) starts from stage 2's iteration 130; its checkpoints plot after it."""
 CELLS = ([("circle", n, 0.5) for n in (4, 6, 10, 20, 30)] + [("swap", n, 0.5) for n in (4, 6, 10, 20, 30)]
          + [("circle", n, 0.2) for n in (20, 30)] + [("random", n, None) for n in (10, 20)])
+CELL_SETS = {"selection": CELLS, "table4": [("circle", n, 0.5) for n in (2, 4, 6)]}
 
 
-def score(path: Path, trials: tuple[int, ...] = TRIALS) -> dict:
+def score(path: Path, trials: tuple[int, ...] = TRIALS, cell_set: str = "selection") -> dict:
     net, meta = load_checkpoint(path)
     cells = {}
-    for name, n, r in CELLS:
+    for name, n, r in CELL_SETS[cell_set]:
         kw = {"n": n} if r is None else {"n": n, "radius": r}
         v = evaluate_greedy(net, [build(name, trial=t, **kw) for t in trials])
         cells[f"{name}:{n}:{r}"] = {k: v[k] for k in ("success_rate", "collision_rate", "links_per_agent_step")}
     sc = float(np.mean([c["success_rate"] - c["collision_rate"] for c in cells.values()]))
     links = float(np.mean([c["links_per_agent_step"] for c in cells.values()]))
     return {"iteration": meta.get("iteration"), "score": sc, "links_per_agent_step": links, "trials": list(trials),
-            "cells": cells}
+            "cell_set": cell_set, "cells": cells}
 
 
 def plot(done: dict, path: Path) -> None:
@@ -97,6 +102,8 @@ def main() -> int:
     ap.add_argument("--trials", default=None,
                     help="FIRST-LAST trial range instead of 300-301, for a second, larger round on the finalists "
                          "(keep it clear of 0-19, reported, and 100-101, validation)")
+    ap.add_argument("--cells", choices=sorted(CELL_SETS), default="selection",
+                    help="selection: the selection set (default); table4: circle r = 0.5, N = 2, 4, 6, for links")
     a = ap.parse_args()
     trials = TRIALS
     if a.trials:
@@ -119,9 +126,10 @@ def main() -> int:
     out = Path(a.out)
     done = json.loads(out.read_text()) if out.is_file() else {}
     for p in a.checkpoints:
-        if p in done and done[p].get("trials", list(TRIALS)) == list(trials):
-            continue  # cached, on the same trials (entries without "trials" predate --trials: 300-301)
-        done[p] = score(Path(p), trials)
+        if (p in done and done[p].get("trials", list(TRIALS)) == list(trials)
+                and done[p].get("cell_set", "selection") == a.cells):
+            continue  # cached, same trials and cells (older entries: trials 300-301, selection cells)
+        done[p] = score(Path(p), trials, a.cells)
         out.write_text(json.dumps(done, indent=1))
         print(f"{p}: iteration {done[p]['iteration']} score {done[p]['score']:.3f} "
               f"links {done[p]['links_per_agent_step']:.2f}", file=sys.stderr, flush=True)

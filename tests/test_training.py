@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -262,3 +263,15 @@ def test_select_checkpoint_refuses_bad_input_in_one_line(tmp_path, extra):
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
     assert not (tmp_path / "sel.json").exists()
+
+
+def test_select_checkpoint_table4_cells_score_the_small_circles_apart_from_the_selection_set(tmp_path):
+    run = train(_small(tmp_path, bc_episodes=0, iterations=1))
+    script = str(Path(__file__).resolve().parents[1] / "scripts" / "select_checkpoint.py")
+    out = tmp_path / "sel.json"
+    cmd = [sys.executable, script, "--out", str(out), "--trials", "300-300", str(run / "last.pt")]
+    subprocess.run([*cmd, "--cells", "table4"], check=True, capture_output=True, timeout=300)
+    entry = json.loads(out.read_text())[str(run / "last.pt")]
+    assert entry["cell_set"] == "table4"
+    assert sorted(entry["cells"]) == ["circle:2:0.5", "circle:4:0.5", "circle:6:0.5"]
+    assert entry["links_per_agent_step"] >= 0.0
