@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -275,3 +277,30 @@ def test_select_checkpoint_table4_cells_score_the_small_circles_apart_from_the_s
     assert entry["cell_set"] == "table4"
     assert sorted(entry["cells"]) == ["circle:2:0.5", "circle:4:0.5", "circle:6:0.5"]
     assert entry["links_per_agent_step"] >= 0.0
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signalled_training_run_saves_its_iteration_and_resumes_from_it(tmp_path, sig):
+    """A run stopped by a signal (also one started in the background, where the shell ignores SIGINT) keeps
+    every finished iteration in last.pt and the log, and ``--resume`` continues from there."""
+    cfg = _small(tmp_path, bc_episodes=0, iterations=500, checkpoint_every=1000)
+    cfg_file = tmp_path / "cfg.json"
+    cfg_file.write_text(json.dumps(cfg.to_dict()))
+    cmd = [sys.executable, "-m", "dmca.deploy.cli", "train", "--config", str(cfg_file)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    log = tmp_path / "t" / "log.csv"
+    deadline = time.time() + 120
+    while time.time() < deadline and (not log.exists() or len(log.read_text().splitlines()) < 3):
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err and "--resume" in err
+    rows = len(log.read_text().splitlines()) - 1
+    ck = torch.load(tmp_path / "t" / "last.pt", weights_only=False)
+    assert 2 <= rows < 500 and ck["iteration"] == rows
+    r = subprocess.run([*cmd, "--resume", "--iterations", "2"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert torch.load(tmp_path / "t" / "last.pt", weights_only=False)["iteration"] == rows + 2
+    assert len(log.read_text().splitlines()) - 1 == rows + 2

@@ -19,7 +19,9 @@ from __future__ import annotations
 import csv
 import json
 import math
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -187,8 +189,41 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> Non
             log(f"imitation round {rnd} epoch {ep}: loss {tot / cnt:.4f} accuracy {acc / cnt:.3f}")
 
 
+class _StopRequest:
+    """SIGINT / SIGTERM during training: finish the running iteration, save ``last.pt``, return; a second
+    signal stops at once. Handlers are installed explicitly, so ``kill -INT`` also reaches a run started in
+    the background (where the shell leaves SIGINT ignored). Main thread only; elsewhere it never fires."""
+
+    def __init__(self) -> None:
+        self.signal_name = ""
+        self._old: dict[int, object] = {}
+
+    def __enter__(self) -> _StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: object) -> None:
+        if self.signal_name:
+            raise KeyboardInterrupt
+        self.signal_name = signal.Signals(signum).name
+        print(f"\ndmca train: {self.signal_name} received, stopping after this iteration "
+              "(signal again to stop now, unsaved)", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
 def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = None) -> Path:
-    """Train; returns the run directory (``best.pt`` there is the model to export)."""
+    """Train; returns the run directory (``best.pt`` there is the model to export). SIGINT or SIGTERM stops
+    it after the running iteration with ``last.pt`` saved, so ``--resume`` continues exactly there."""
+    with _StopRequest() as stop:
+        return _train(cfg, resume, max_iterations, stop)
+
+
+def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _StopRequest) -> Path:
     torch.set_num_threads(cfg.threads)
     run = Path(cfg.out_dir) / cfg.name
     run.mkdir(parents=True, exist_ok=True)
@@ -246,6 +281,8 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
     snap_dir = run / "snapshots"  # for scripts/select_checkpoint.py and scripts/average_checkpoints.py
     done = start_iter  # iterations completed (the next one to run on resume)
     for it in range(start_iter, end_iter):
+        if stop.signal_name:
+            break
         if (time.time() - t0 + wall_before) > cfg.wall_time_h * 3600:
             log("wall-time budget reached")
             break
@@ -286,6 +323,10 @@ def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = N
     save(ckpt_path, done)
     if not best_path.exists():
         save(best_path, done)
+    if stop.signal_name:
+        log(f"stopped by {stop.signal_name} after iteration {done}")
+        print(f"dmca train: stopped by {stop.signal_name} after {done} iterations; {ckpt_path} saved, continue "
+              "with --resume", file=sys.stderr, flush=True)
     csv_file.close()
     text_log.close()
     return run
