@@ -190,8 +190,9 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> Non
 
 
 class _StopRequest:
-    """SIGINT / SIGTERM during training: finish the running iteration, save ``last.pt``, return; a second
-    signal stops at once. Handlers are installed explicitly, so ``kill -INT`` also reaches a run started in
+    """SIGINT / SIGTERM during training: finish the running iteration, save ``last.pt``, return (during the
+    imitation warm start, which saves nothing, the stop comes once PPO would begin); a second signal stops at
+    once, unsaved. Handlers are installed explicitly, so ``kill -INT`` also reaches a run started in
     the background (where the shell leaves SIGINT ignored). Main thread only; elsewhere it never fires."""
 
     def __init__(self) -> None:
