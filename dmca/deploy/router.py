@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import signal
 import sys
 import threading
 import time
@@ -33,6 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from dmca.errors import UserError
+from dmca.signals import on_stop_signals
 
 log = logging.getLogger("dmca.router")
 
@@ -350,17 +350,8 @@ def run(args: argparse.Namespace) -> int:
         router_id=args.id, members=members, lease_ms=args.lease_ms,
     )  # fmt: skip
     stop = threading.Event()
-
-    def _on_signal(signum: int, frame: Any) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        with Router(conf) as router:
-            log.info("router %s up: %s", router.zid[:8], desc)
-            router.serve(stop, interval_s=args.status_interval)
-            log.info("router %s: stopping", router.zid[:8])
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with on_stop_signals(lambda signum: stop.set()), Router(conf) as router:
+        log.info("router %s up: %s", router.zid[:8], desc)
+        router.serve(stop, interval_s=args.status_interval)
+        log.info("router %s: stopping", router.zid[:8])
     return 0

@@ -21,13 +21,13 @@ import json
 import math
 import signal
 import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from dmca.signals import on_stop_signals
 from dmca.sim_world.dynamics import N_ACTIONS
 from dmca.training.config import TrainConfig
 from dmca.training.curriculum import imitation_batch, training_batch, validation_set
@@ -192,35 +192,25 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> Non
 class _StopRequest:
     """SIGINT / SIGTERM during training: finish the running iteration, save ``last.pt``, return (during the
     imitation warm start, which saves nothing, the stop comes once PPO would begin); a second signal stops at
-    once, unsaved. Handlers are installed explicitly, so ``kill -INT`` also reaches a run started in
-    the background (where the shell leaves SIGINT ignored). Main thread only; elsewhere it never fires."""
+    once, unsaved. Installed by :func:`dmca.signals.on_stop_signals`, so ``kill -INT`` also reaches a run
+    started in the background."""
 
     def __init__(self) -> None:
         self.signal_name = ""
-        self._old: dict[int, object] = {}
 
-    def __enter__(self) -> _StopRequest:
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self._old[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def _handle(self, signum: int, frame: object) -> None:
+    def __call__(self, signum: int) -> None:
         if self.signal_name:
             raise KeyboardInterrupt
         self.signal_name = signal.Signals(signum).name
         print(f"\ndmca train: {self.signal_name} received, stopping after this iteration "
               "(signal again to stop now, unsaved)", file=sys.stderr, flush=True)
 
-    def __exit__(self, *exc: object) -> None:
-        for sig, old in self._old.items():
-            signal.signal(sig, old)
-
 
 def train(cfg: TrainConfig, resume: bool = False, max_iterations: int | None = None) -> Path:
     """Train; returns the run directory (``best.pt`` there is the model to export). SIGINT or SIGTERM stops
     it after the running iteration with ``last.pt`` saved, so ``--resume`` continues exactly there."""
-    with _StopRequest() as stop:
+    stop = _StopRequest()
+    with on_stop_signals(stop):
         return _train(cfg, resume, max_iterations, stop)
 
 
