@@ -304,3 +304,53 @@ def test_a_signalled_training_run_saves_its_iteration_and_resumes_from_it(tmp_pa
     assert r.returncode == 0, r.stderr
     assert torch.load(tmp_path / "t" / "last.pt", weights_only=False)["iteration"] == rows + 2
     assert len(log.read_text().splitlines()) - 1 == rows + 2
+
+
+def test_teacher_labels_only_the_marked_episodes_and_the_learner_still_drives():
+    from dmca.agent.orca import OrcaPolicy
+
+    cfg = TrainConfig(nav_layers=[32, 32])
+    net = make_net(cfg)
+    scen = [build("swap", n=4, trial=0), build("circle", n=4, trial=0)]
+    gen = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    plain, _ = rollout(net, scen, 10, 0.99, 0.95, 0.0, gen())
+    labelled, _ = rollout(net, scen, 10, 0.99, 0.95, 0.0, gen(), teacher=OrcaPolicy(),
+                          teacher_episodes=np.array([True, False]))
+    assert (plain.bc_label == -1).all()
+    assert torch.equal(plain.action, labelled.action)  # labelling changes nothing the learner does
+    lab = labelled.bc_label >= 0
+    # rows of each step are episode-major: the swap's 4 agents, then the circle's 4 (all still driving)
+    assert len(labelled) == 10 * 8
+    per_step = lab.reshape(-1, 8)
+    assert per_step[:, :4].all() and not per_step[:, 4:].any()
+    assert int(labelled.bc_label.max()) < 11
+
+
+def test_auxiliary_imitation_pulls_the_policy_towards_the_teacher():
+    """PPO plus the teacher's cross-entropy must agree with the teacher more than the same PPO update alone."""
+    from dmca.agent.orca import OrcaPolicy
+    from dmca.training.train import ppo_update
+
+    def agreement(coef: float) -> float:
+        cfg = TrainConfig(nav_layers=[32, 32], lr=1e-3, epochs=4, minibatch=256, aux_bc_coef=coef)
+        torch.manual_seed(0)
+        net = make_net(cfg)
+        s, _ = rollout(net, [build("swap", n=6, trial=0)], 40, 0.99, 0.95, 0.0, torch.Generator().manual_seed(0),
+                       teacher=OrcaPolicy(), teacher_episodes=np.array([True]))
+        opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+        for _ in range(10):
+            out = ppo_update(net, opt, s, cfg, torch.Generator().manual_seed(1))
+        assert ("bc_loss" in out) == (coef > 0)
+        with torch.no_grad():
+            logits, _ = net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float() * s.cand_mask.float())
+        return float((logits.argmax(-1) == s.bc_label).float().mean())
+
+    with_teacher, without = agreement(1.0), agreement(0.0)
+    assert with_teacher > without + 0.1, (with_teacher, without)
+
+
+def test_bad_teacher_is_refused(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text('aux_bc_teacher = "rvo"\n')
+    with pytest.raises(UserError, match="aux_bc_teacher must be 'orca' or 'bvc'"):
+        TrainConfig.load(p)

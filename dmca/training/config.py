@@ -79,6 +79,14 @@ class TrainConfig:
     """Weight of the value loss."""
     max_grad_norm: float = 0.5
     """Gradient clipping."""
+    # -- auxiliary imitation during PPO (DAgger on the learner's own states) -----------------------------
+    aux_bc_coef: float = 0.0
+    """Weight of the cross-entropy to a teacher's discrete action in the episodes of aux_bc_scenarios, added to
+    the PPO loss (0: off). The learner drives; the teacher only labels."""
+    aux_bc_teacher: str = "orca"
+    """The labelling planner: 'orca' or 'bvc'."""
+    aux_bc_scenarios: list = field(default_factory=lambda: ["swap"])
+    """Scenario names whose agent-steps the teacher labels (ORCA deadlocks on circles: keep them out)."""
     # -- curriculum ------------------------------------------------------------------------------------
     phase1_iters: int = 60
     """Iterations with at most 4 agents (paper: simple scenarios first)."""
@@ -127,6 +135,10 @@ class TrainConfig:
 
         if cfg.curriculum not in CURRICULA:
             raise UserError(f"config {p}: curriculum must be one of {', '.join(CURRICULA)}, got {cfg.curriculum!r}")
+        if cfg.aux_bc_teacher not in ("orca", "bvc"):
+            raise UserError(f"config {p}: aux_bc_teacher must be 'orca' or 'bvc', got {cfg.aux_bc_teacher!r}")
+        if cfg.aux_bc_coef < 0:
+            raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.encoder not in ("attention", "lstm"):
             raise UserError(f"config {p}: encoder must be 'attention' or 'lstm', got {cfg.encoder!r}")
         return cfg

@@ -36,6 +36,8 @@ class Samples:
     value: torch.Tensor
     adv: torch.Tensor
     ret: torch.Tensor
+    bc_label: torch.Tensor
+    """The teacher's discrete action where the auxiliary imitation labels this agent-step, else -1."""
 
     def __len__(self) -> int:
         return int(self.ego.shape[0])
@@ -88,6 +90,8 @@ def rollout(
     expert=None,
     random_link_p: float | None = None,
     learner_executes: bool = False,
+    teacher=None,
+    teacher_episodes: np.ndarray | None = None,
 ) -> tuple[Samples, RolloutStats]:
     """Run every scenario to its end (or ``max_steps``) with the network sampling actions and links.
 
@@ -95,6 +99,10 @@ def rollout(
     nearest discrete action (imitation data); links are then drawn with probability ``random_link_p`` so the
     network sees both linked and unlinked candidates. With ``learner_executes`` as well, the network's greedy
     action is executed and the expert's is only the label (DAgger: the data covers the learner's mistakes).
+
+    With ``teacher`` (same interface) and ``teacher_episodes`` (bool per scenario), the network still samples
+    and executes its own actions, and the agent-steps of the marked episodes get the teacher's discrete
+    action in ``Samples.bc_label`` (-1 elsewhere) for the auxiliary imitation loss of PPO.
     """
     communicate = bool(getattr(net.config, "communicate", True))
     engine = BatchedEngine(scenarios, record=False)
@@ -102,7 +110,7 @@ def rollout(
     B, N = engine.B, engine.N
     A_total = B * N
     cols: dict[str, list] = {k: [] for k in ("ego", "obs", "obs_mask", "cand", "cand_mask", "comm", "links",
-                                              "action", "logp")}
+                                              "action", "logp", "bc_label")}
     V, R, P, TERM, IDX = [], [], [], [], []
     n_samples = 0
     total_links = 0
@@ -137,6 +145,12 @@ def rollout(
             lp = torch.log_softmax(logits, -1).gather(-1, act_t[:, None]).squeeze(-1)
             if ll is not None:
                 lp = lp + link_logp(ll, links_t, cm)
+        bc_label = np.full(rows.size, -1, dtype=np.int64)
+        if teacher is not None and teacher_episodes is not None:
+            marked = np.flatnonzero(teacher_episodes[rows // N])
+            if marked.size:
+                sub = obs.take(marked)
+                bc_label[marked] = expert_action(teacher.velocities(sub), sub.heading, sub.v_pref)
         speed, dpsi = discrete_to_command(act, obs.v_pref)
         prev_goal, prev_col = engine.at_goal.reshape(-1)[rows].copy(), engine.collided.reshape(-1)[rows].copy()
         engine.apply(rows, speed, dpsi, PolicyOutput(speed, dpsi, act, links=cmask, link_ids=feat.cand_ids,
@@ -148,7 +162,8 @@ def rollout(
         total_links += int(nl.sum())
         r = step_reward(arrived, collided, gap, nl, lambda_comm)
         for k, v in (("ego", ego), ("obs", ob), ("obs_mask", om), ("cand", cand), ("cand_mask", cm),
-                     ("comm", comm_t), ("links", links_t), ("action", act_t), ("logp", lp)):
+                     ("comm", comm_t), ("links", links_t), ("action", act_t), ("logp", lp),
+                     ("bc_label", torch.as_tensor(bc_label))):
             cols[k].append(v)
         v_full = np.zeros(A_total, dtype=np.float32)
         r_full = np.zeros(A_total, dtype=np.float32)

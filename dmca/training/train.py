@@ -37,7 +37,7 @@ from dmca.training.rollout import Samples, evaluate_greedy, link_logp, rollout
 LOG_FIELDS = ["iteration", "phase", "wall_s", "agent_steps", "rollout_s", "update_s", "mean_return",
               "success_rate", "collision_rate", "links_per_agent_step", "steps_to_goal", "policy_loss",
               "value_loss", "entropy", "val_success", "val_collision", "val_makespan", "val_links", "approx_kl",
-              "update_epochs"]
+              "update_epochs", "bc_loss", "bc_agree"]
 
 
 class Progress:
@@ -80,7 +80,10 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
     adv = (raw - raw.mean()) / sigma
     n = len(s)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0}
-    count = 0
+    bc_on = cfg.aux_bc_coef > 0 and bool((s.bc_label >= 0).any())
+    if bc_on:
+        stats.update(bc_loss=0.0, bc_agree=0.0)
+    count, bc_n = 0, 0
     kl_sum, kl_n, epochs_run, stopped = 0.0, 0, 0.0, False
     batches = max(math.ceil(n / cfg.minibatch), 1)
     for _ in range(cfg.epochs):
@@ -120,6 +123,16 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
             loss = pg + cfg.value_coef * vl - cfg.entropy_coef * ent - cfg.link_entropy_coef * link_ent
             if exact:
                 loss = loss + (cfg.lambda_comm / sigma) * link_cost
+            if bc_on:
+                # DAgger during PPO: on the learner's own states the teacher's action is the label; minibatches
+                # without labelled rows add nothing.
+                lab = b.bc_label >= 0
+                if lab.any():
+                    bc = torch.nn.functional.cross_entropy(logits[lab], b.bc_label[lab])
+                    loss = loss + cfg.aux_bc_coef * bc * lab.float().mean()
+                    stats["bc_loss"] += float(bc.detach())
+                    stats["bc_agree"] += float((logits[lab].argmax(-1) == b.bc_label[lab]).float().mean())
+                    bc_n += 1
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
@@ -128,10 +141,23 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
             stats["value_loss"] += float(vl.detach())
             stats["entropy"] += float(ent.detach())
             count += 1
-    out = {k: v / max(count, 1) for k, v in stats.items()}
+    out = {k: v / max(bc_n if k.startswith("bc_") else count, 1) for k, v in stats.items()}
     out["approx_kl"] = kl_sum / max(kl_n, 1)
     out["update_epochs"] = epochs_run  # fraction of cfg.epochs' minibatch steps taken, in epochs
     return out
+
+
+def make_teacher(cfg: TrainConfig):
+    """The planner that labels the auxiliary imitation (TrainConfig.aux_bc_teacher)."""
+    if cfg.aux_bc_teacher == "bvc":
+        from dmca.agent.bvc import BvcPolicy
+
+        return BvcPolicy()
+    from dmca.agent.orca import OrcaPolicy
+
+    teacher = OrcaPolicy()
+    teacher.reset(cfg.seed)
+    return teacher
 
 
 def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> None:
@@ -258,6 +284,7 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         writer.writeheader()
     t0 = time.time()
     val_scen = validation_set()
+    teacher = make_teacher(cfg) if cfg.aux_bc_coef > 0 else None
     end_iter = cfg.iterations if max_iterations is None else min(cfg.iterations, start_iter + max_iterations)
     bar = Progress(end_iter, "ppo", start=start_iter, deadline_s=cfg.wall_time_h * 3600 - wall_before)
 
@@ -281,7 +308,12 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         scen = training_batch(it, cfg.episodes_per_iter, cfg.seed, cfg.phase1_iters, cfg.phase2_max_agents,
                               cfg.train_scenario, cfg.curriculum)
         tr = time.time()
-        samples, st = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen)
+        marked = None
+        if teacher is not None:
+            teacher.reset(cfg.seed * 100_003 + it)  # per iteration, so a resumed run labels exactly the same
+            marked = np.array([sc.name.split("-")[0] in cfg.aux_bc_scenarios for sc in scen])
+        samples, st = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
+                              teacher=teacher, teacher_episodes=marked)
         tu = time.time()
         upd = ppo_update(net, opt, samples, cfg, gen)
         te = time.time()
