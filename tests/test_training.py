@@ -354,3 +354,38 @@ def test_bad_teacher_is_refused(tmp_path):
     p.write_text('aux_bc_teacher = "rvo"\n')
     with pytest.raises(UserError, match="aux_bc_teacher must be 'orca' or 'bvc'"):
         TrainConfig.load(p)
+
+
+def test_anchor_kl_holds_the_update_near_the_start():
+    """With the anchor term the same PPO steps leave the policy closer to where it started (actions and links)."""
+    import copy
+
+    from dmca.training.train import anchor_log_probs, ppo_update
+
+    def drift(coef: float) -> tuple[float, float]:
+        cfg = TrainConfig(nav_layers=[32, 32], lr=3e-3, epochs=6, minibatch=64, anchor_kl_coef=coef,
+                          entropy_coef=0.0, link_entropy_coef=0.0)
+        torch.manual_seed(0)
+        net = make_net(cfg)
+        anchor = copy.deepcopy(net).requires_grad_(False)
+        s, _ = rollout(net, [build("circle", n=6, trial=0)], 40, 0.99, 0.95, 0.0, torch.Generator().manual_seed(0))
+        out = ppo_update(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), s, cfg, torch.Generator().manual_seed(1),
+                         anchor if coef > 0 else None)
+        assert ("anchor_kl" in out) == (coef > 0)
+        ref_a, ref_l = anchor_log_probs(anchor, s)
+        new_a, new_l = anchor_log_probs(net, s)
+        kl_a = float((ref_a.exp() * (ref_a - new_a)).sum(-1).mean())
+        kl_l = float(((ref_l.exp() * (ref_l - new_l)).sum(-1) * s.cand_mask.float()).sum(-1).mean())
+        return kl_a, kl_l
+
+    free_a, free_l = drift(0.0)
+    held_a, held_l = drift(20.0)
+    assert held_a < 0.5 * free_a, (held_a, free_a)
+    assert held_l < free_l, (held_l, free_l)
+
+
+def test_anchor_needs_a_start_checkpoint(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("anchor_kl_coef = 0.1\n")
+    with pytest.raises(UserError, match="needs init_checkpoint"):
+        TrainConfig.load(p)

@@ -79,6 +79,9 @@ class TrainConfig:
     """Weight of the value loss."""
     max_grad_norm: float = 0.5
     """Gradient clipping."""
+    anchor_kl_coef: float = 0.0
+    """Weight of KL(start || policy), actions and links, on each rollout's states, the start being
+    init_checkpoint's weights (0: off): holds a fine-tune near the model it sets out to improve."""
     # -- auxiliary imitation during PPO (DAgger on the learner's own states) -----------------------------
     aux_bc_coef: float = 0.0
     """Weight of the cross-entropy to a teacher's discrete action in the episodes of aux_bc_scenarios, added to
@@ -137,6 +140,8 @@ class TrainConfig:
             raise UserError(f"config {p}: curriculum must be one of {', '.join(CURRICULA)}, got {cfg.curriculum!r}")
         if cfg.aux_bc_teacher not in ("orca", "bvc"):
             raise UserError(f"config {p}: aux_bc_teacher must be 'orca' or 'bvc', got {cfg.aux_bc_teacher!r}")
+        if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
+            raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.encoder not in ("attention", "lstm"):

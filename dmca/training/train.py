@@ -37,7 +37,7 @@ from dmca.training.rollout import Samples, evaluate_greedy, link_logp, rollout
 LOG_FIELDS = ["iteration", "phase", "wall_s", "agent_steps", "rollout_s", "update_s", "mean_return",
               "success_rate", "collision_rate", "links_per_agent_step", "steps_to_goal", "policy_loss",
               "value_loss", "entropy", "val_success", "val_collision", "val_makespan", "val_links", "approx_kl",
-              "update_epochs", "bc_loss", "bc_agree"]
+              "update_epochs", "bc_loss", "bc_agree", "anchor_kl"]
 
 
 class Progress:
@@ -68,8 +68,21 @@ def make_net(cfg: TrainConfig) -> DMCANet:
     return DMCANet(NetConfig(encoder=cfg.encoder, communicate=cfg.communicate, nav_layers=tuple(cfg.nav_layers)))
 
 
+@torch.no_grad()
+def anchor_log_probs(anchor: DMCANet, s: Samples, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The anchor's action log-probabilities (n, 11) and link log-probabilities (n, K_comm, 2) on the samples."""
+    acts, links = [], []
+    for start in range(0, len(s), chunk):
+        b = s.index(torch.arange(start, min(start + chunk, len(s))))
+        logits, _ = anchor(b.ego, b.obs, b.obs_mask, b.comm, b.links.float() * b.cand_mask.float())
+        acts.append(torch.log_softmax(logits, -1))
+        if anchor.config.communicate:
+            links.append(torch.log_softmax(anchor.link_logits(b.cand), -1))
+    return torch.cat(acts), (torch.cat(links) if links else None)
+
+
 def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainConfig,
-               gen: torch.Generator) -> dict:
+               gen: torch.Generator, anchor: DMCANet | None = None) -> dict:
     raw = s.adv
     exact = cfg.exact_link_cost and cfg.lambda_comm > 0.0 and net.config.communicate
     if exact:
@@ -84,6 +97,9 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
     if bc_on:
         stats.update(bc_loss=0.0, bc_agree=0.0)
     count, bc_n = 0, 0
+    if anchor is not None:
+        ref_act, ref_link = anchor_log_probs(anchor, s)
+        stats["anchor_kl"] = 0.0
     kl_sum, kl_n, epochs_run, stopped = 0.0, 0, 0.0, False
     batches = max(math.ceil(n / cfg.minibatch), 1)
     for _ in range(cfg.epochs):
@@ -123,6 +139,16 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
             loss = pg + cfg.value_coef * vl - cfg.entropy_coef * ent - cfg.link_entropy_coef * link_ent
             if exact:
                 loss = loss + (cfg.lambda_comm / sigma) * link_cost
+            if anchor is not None:
+                # KL(anchor || policy) of the action and of each real candidate's link decision
+                ra = ref_act[idx]
+                akl = (ra.exp() * (ra - logp_all)).sum(-1).mean()
+                if ref_link is not None:
+                    rl = ref_link[idx]
+                    lkl = (rl.exp() * (rl - lpl)).sum(-1)
+                    akl = akl + (lkl * b.cand_mask.float()).sum(-1).mean()
+                loss = loss + cfg.anchor_kl_coef * akl
+                stats["anchor_kl"] += float(akl.detach())
             if bc_on:
                 # DAgger during PPO: on the learner's own states the teacher's action is the label; minibatches
                 # without labelled rows add nothing.
@@ -285,6 +311,11 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
     t0 = time.time()
     val_scen = validation_set()
     teacher = make_teacher(cfg) if cfg.aux_bc_coef > 0 else None
+    anchor = None
+    if cfg.anchor_kl_coef > 0:  # rebuilt from the file on resume, so a resumed run pulls towards the same point
+        anchor = make_net(cfg)
+        anchor.load_state_dict(torch.load(cfg.init_checkpoint, weights_only=False)["model"])
+        anchor.requires_grad_(False)
     end_iter = cfg.iterations if max_iterations is None else min(cfg.iterations, start_iter + max_iterations)
     bar = Progress(end_iter, "ppo", start=start_iter, deadline_s=cfg.wall_time_h * 3600 - wall_before)
 
@@ -315,7 +346,7 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         samples, st = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
                               teacher=teacher, teacher_episodes=marked)
         tu = time.time()
-        upd = ppo_update(net, opt, samples, cfg, gen)
+        upd = ppo_update(net, opt, samples, cfg, gen, anchor)
         te = time.time()
         row = {"iteration": it, "phase": phase, "wall_s": round(wall_before + te - t0, 1),
                "agent_steps": st.agent_steps, "rollout_s": round(tu - tr, 2), "update_s": round(te - tu, 2),
