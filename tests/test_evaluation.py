@@ -167,3 +167,29 @@ def test_dmca_eval_bad_arguments(args: list[str], needle: str, tmp_path: Path) -
     assert p.returncode == 2
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and needle in lines[0] and "Traceback" not in p.stderr
+
+
+def _collision_breakdown(*args: str) -> subprocess.CompletedProcess:
+    script = Path(__file__).resolve().parents[1] / "scripts" / "collision_breakdown.py"
+    return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=300)
+
+
+def test_collision_breakdown_attributes_head_on_and_obstacle_hits():
+    """Straight-to-goal agents meet their swap partner head-on (both move: mutual) and, in the obstacle swap,
+    hit the disks in the middle; every collision is attributed exactly once."""
+    swap = _collision_breakdown("--policy", "straight", "--agents", "4", "--trials", "0-1", "--json")
+    obst = _collision_breakdown("--policy", "straight", "--scenario", "obstacle_swap", "--agents", "8",
+                                "--trials", "0-1", "--json")
+    a, b = json.loads(swap.stdout), json.loads(obst.stdout)
+    assert a["agents"] == 8 and a["collided"] == 8 and a["mutual"] == 8
+    assert b["obstacle"] == b["collided"] == 16
+    for r in (a, b):
+        assert r["collided"] == sum(r[k] for k in ("mutual", "parked", "wreck", "obstacle"))
+        assert 0 < r["median_to_goal_m"] < 10
+
+
+@pytest.mark.parametrize("args", [["--trials", "5-1"], ["--scenario", "nope"], ["--agents", "x"],
+                                  ["--policy", "nope"]])
+def test_collision_breakdown_refuses_bad_input_in_one_line(args):
+    bad = _collision_breakdown(*args)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
