@@ -8,7 +8,7 @@ cd "$(dirname "$0")/.."
 runs=${1:-runs}
 py=.venv/bin/python
 mkdir -p models/checkpoints docs/results/training
-for entry in ${SHIP:-dmca-s5:dmca:models/checkpoints/dmca.shipped.pt dmca-lc-s6b:dmca-lc:models/checkpoints/dmca-lc.shipped.pt ga3c:ga3c}; do
+for entry in ${SHIP:-dmca-s7c:dmca:models/checkpoints/dmca.shipped.pt dmca-lc-s6b:dmca-lc:models/checkpoints/dmca-lc.shipped.pt ga3c:ga3c}; do
   IFS=: read -r run name ckpt <<< "$entry"
   ckpt=${ckpt:-$runs/$run/best.pt}
   [ -f "$ckpt" ] || { echo "skip $name: no $ckpt"; continue; }
