@@ -11,6 +11,11 @@ is credited with is the navigation return minus ``lambda_comm`` per link, so lin
 reinforced and, for DMCA-LC, useless ones are discouraged. (The paper back-propagates through a
 straight-through Gumbel-Softmax instead; the score-function form is unbiased and needs no temperature.)
 
+Two optional terms of the PPO loss, both off by default (docs/results/NOTES.md, stage 7): a KL anchor to the
+weights a fine-tune starts from (``anchor_kl_coef``), which keeps long fine-tunes from drifting down, and an
+auxiliary imitation of a planner on the learner's own states (``aux_bc_coef``; tried with ORCA in swaps, it
+made the swaps worse).
+
 Reads top to bottom: settings → warm start → loop {rollout → GAE → PPO epochs → log → validate → save}.
 """
 
