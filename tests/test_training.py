@@ -143,10 +143,15 @@ def test_shipped_configs_load(path):
         assert (path.parent.parent / cfg.init_checkpoint).is_file(), cfg.init_checkpoint
 
 
-def test_unknown_curriculum_is_refused(tmp_path):
+@pytest.mark.parametrize("text, message", [
+    ('curriculum = "hardest"\n', "curriculum must be one of mixed, dense"),
+    ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be 'orca' or 'bvc'"),
+    ("anchor_kl_coef = 0.1\n", "needs init_checkpoint"),
+])
+def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
-    bad.write_text('curriculum = "hardest"\n')
-    with pytest.raises(UserError, match="curriculum must be one of mixed, dense"):
+    bad.write_text(text)
+    with pytest.raises(UserError, match=message):
         TrainConfig.load(bad)
 
 
@@ -349,13 +354,6 @@ def test_auxiliary_imitation_pulls_the_policy_towards_the_teacher():
     assert with_teacher > without + 0.1, (with_teacher, without)
 
 
-def test_bad_teacher_is_refused(tmp_path):
-    p = tmp_path / "c.toml"
-    p.write_text('aux_bc_teacher = "rvo"\n')
-    with pytest.raises(UserError, match="aux_bc_teacher must be 'orca' or 'bvc'"):
-        TrainConfig.load(p)
-
-
 def test_anchor_kl_holds_the_update_near_the_start():
     """With the anchor term the same PPO steps leave the policy closer to where it started (actions and links)."""
     import copy
@@ -382,10 +380,3 @@ def test_anchor_kl_holds_the_update_near_the_start():
     held_a, held_l = drift(20.0)
     assert held_a < 0.5 * free_a, (held_a, free_a)
     assert held_l < free_l, (held_l, free_l)
-
-
-def test_anchor_needs_a_start_checkpoint(tmp_path):
-    p = tmp_path / "c.toml"
-    p.write_text("anchor_kl_coef = 0.1\n")
-    with pytest.raises(UserError, match="needs init_checkpoint"):
-        TrainConfig.load(p)
