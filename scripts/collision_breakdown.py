@@ -20,6 +20,7 @@ from collections import Counter
 import numpy as np
 
 from dmca.errors import UserError
+from dmca.evaluation.cli import parse_agent_counts, parse_trial_range
 from dmca.evaluation.policies import make_policy
 from dmca.sim_world.engine import BatchedEngine
 from dmca.sim_world.scenarios import SCENARIOS, build
@@ -64,17 +65,6 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
     }
 
 
-def _trials(text: str) -> range:
-    try:
-        first, _, last = text.partition("-")
-        lo, hi = int(first), int(last or first)
-    except ValueError:
-        raise UserError(f"--trials must be FIRST-LAST (e.g. 300-305), got {text!r}") from None
-    if lo < 0 or hi < lo:
-        raise UserError(f"--trials must be FIRST-LAST with 0 <= FIRST <= LAST, got {text!r}")
-    return range(lo, hi + 1)
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--policy", default="dmca", help="a dmca eval policy spec (default dmca)")
@@ -87,13 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.scenario not in SCENARIOS:
             raise UserError(f"unknown scenario {args.scenario!r}; choose one of {', '.join(sorted(SCENARIOS))}")
-        try:
-            counts = [int(x) for x in args.agents.split(",") if x.strip()]
-        except ValueError:
-            raise UserError(f"--agents must be comma-separated integers, got {args.agents!r}") from None
-        if not counts or min(counts) < 1:
-            raise UserError(f"--agents must name at least one count >= 1, got {args.agents!r}")
-        trials = _trials(args.trials)
+        counts = parse_agent_counts(args.agents)
+        trials = parse_trial_range(args.trials)
         rows = [breakdown(args.policy, args.scenario, n, trials, args.radius) for n in counts]
     except UserError as exc:
         print(f"collision_breakdown: {exc}", file=sys.stderr)

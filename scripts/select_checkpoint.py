@@ -23,6 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dmca.errors import UserError
+from dmca.evaluation.cli import parse_trial_range
 from dmca.sim_world.scenarios import build
 from dmca.training.model import load_checkpoint
 from dmca.training.rollout import evaluate_greedy
@@ -107,10 +109,9 @@ def main() -> int:
     a = ap.parse_args()
     trials = TRIALS
     if a.trials:
-        first, _, last = a.trials.partition("-")
         try:
-            trials = tuple(range(int(first), int(last or first) + 1))
-        except ValueError:
+            trials = tuple(parse_trial_range(a.trials))
+        except UserError:
             trials = ()
         if not trials or set(trials) & (set(range(20)) | {100, 101}):
             print("select_checkpoint: --trials takes FIRST-LAST (e.g. 302-305), clear of the reported trials "

@@ -70,7 +70,8 @@ def _float(text: str, flag: str) -> float:
         raise UserError(f"{flag}: {text.strip()!r} is not a number") from None
 
 
-def _int_list(text: str | None, flag: str) -> list[int | None]:
+def parse_agent_counts(text: str | None, flag: str = "--agents") -> list[int | None]:
+    """'4,6,10' -> [4, 6, 10] (duplicates dropped; None: the scenario's default count)."""
     if text is None:
         return [None]
     out: list[int | None] = []
@@ -84,6 +85,18 @@ def _int_list(text: str | None, flag: str) -> list[int | None]:
         if v not in out:
             out.append(v)
     return out
+
+
+def parse_trial_range(text: str, flag: str = "--trials") -> range:
+    """'300-305' -> range(300, 306); a single number is a one-trial range."""
+    first, _, last = text.strip().partition("-")
+    try:
+        lo, hi = int(first), int(last or first)
+    except ValueError:
+        raise UserError(f"{flag} must be FIRST-LAST (e.g. 300-305), got {text!r}") from None
+    if lo < 0 or hi < lo:
+        raise UserError(f"{flag} must be FIRST-LAST with 0 <= FIRST <= LAST, got {text!r}")
+    return range(lo, hi + 1)
 
 
 def _float_list(text: str | None, flag: str) -> list[float | None]:
@@ -117,7 +130,7 @@ def _scenarios(text: str) -> list[str]:
 def build_grid(args: argparse.Namespace) -> Grid:
     return Grid(
         scenarios=_scenarios(args.scenario),
-        agents=_int_list(args.agents, "--agents"),
+        agents=parse_agent_counts(args.agents, "--agents"),
         radii=_float_list(args.radius, "--radius"),
         policies=parse_policies(args.policies),
         trials=_int(args.trials, "--trials", 1),
