@@ -24,6 +24,7 @@ from dmca.training.model import (  # noqa: E402
     link_log_prob,
     load_checkpoint,
     save_checkpoint,
+    widen_for_comm_goal,
 )
 
 TOL = 1e-4
@@ -68,7 +69,7 @@ def exported_lstm(tmp_path_factory):
 
 def _parity(net: DMCANet, links: Path, policy: Path, batch: int, mask: str, seed: int) -> dict[str, float]:
     cfg = net.config
-    x = random_inputs(batch, cfg.k_obs, cfg.k_comm, np.random.default_rng(seed), mask)
+    x = random_inputs(batch, cfg.k_obs, cfg.k_comm, np.random.default_rng(seed), mask, cfg.comm_goal)
     t = {k: torch.from_numpy(v) for k, v in x.items()}
     with torch.no_grad():
         p_ref = net.p_link(t["cand"]).numpy()
@@ -133,6 +134,34 @@ def test_model_card(exported):
 
     model = onnx.load(str(res.policy), load_external_data=False)
     assert any(o.version == 18 for o in model.opset_import if o.domain in ("", "ai.onnx"))
+
+
+SMALL = {"nav_layers": (32,), "kq_dim": 20, "v_dim": 20, "att_out": 8, "lstm_hidden": 8}
+
+
+def test_widening_for_comm_goal_keeps_the_policy_and_exports_with_parity(tmp_path):
+    torch.manual_seed(2)
+    net = DMCANet(NetConfig(**SMALL)).eval()
+    wide = DMCANet(NetConfig(**SMALL, comm_goal=True)).eval()
+    wide.load_state_dict(widen_for_comm_goal(net.state_dict()))
+    t = {k: torch.from_numpy(v) for k, v in random_inputs(16, 10, 3, np.random.default_rng(4), "full", True).items()}
+    assert t["comm"].shape == (16, 3, 12)
+    with torch.no_grad():
+        lg, v = net(t["ego"], t["obs"], t["obs_mask"], t["comm"][..., :10], t["comm_mask"])
+        lg_w, v_w = wide(*(t[k] for k in POLICY_INPUTS))
+        assert torch.equal(lg, lg_w) and torch.equal(v, v_w)  # the same policy, exactly
+        wide.comm_lstm.weight_ih[:, 10:] += 0.5
+        lg_moved, _ = wide(*(t[k] for k in POLICY_INPUTS))
+    assert float((lg_moved - lg).abs().max()) > 1e-3  # the goal values do reach the network
+    assert widen_for_comm_goal(wide.state_dict())["comm_lstm.weight_ih"].shape == (32, 12)  # idempotent
+    res = export_onnx(wide, tmp_path, "g", {})
+    card = json.loads(res.card.read_text())
+    assert card["feature_spec"]["comm_goal"] is True and card["net_config"]["comm_goal"] is True
+    for mask in ("empty", "full", "random"):
+        d = _parity(wide, res.links, res.policy, 9, mask, seed=1)
+        assert max(d.values()) < TOL, d
+    with pytest.raises(ValueError, match="comm_goal"):
+        export_onnx(wide, tmp_path, "g2", {}, feature_spec=FeatureSpec())
 
 
 def test_card_extra_cannot_clobber(tmp_path):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dmca.agent.features import COMM_DIM, EGO_DIM, OBS_DIM, FeatureSpec, build_features, comm_states
+from dmca.agent.features import COMM_DIM, EGO_DIM, OBS_DIM, FeatureSpec, build_features, comm_dim, comm_states
 from dmca.agent.observation import Observation
 from dmca.agent.policy import IntentReplies
 from dmca.sim_world.sensing import sense
@@ -226,3 +226,21 @@ def test_comm_states_heading_difference_is_wrapped() -> None:
     comm, _ = comm_states(obs, f, replies, np.array([[True]]))
     assert comm[0, 0, 9] == pytest.approx(2 * PI - 6.0)
     assert comm[0, 0, 7] == pytest.approx(0.0)
+
+
+def test_comm_goal_appends_the_neighbours_goal_in_the_ego_frame() -> None:
+    # Ego at the origin heading for (0, 5): the ego x-axis is world +y, its y-axis world -x.
+    obs = make_obs((0.0, 0.0), (0.0, 5.0), heading=1.0, vel=(0.0, 0.0), radius=0.3, v_pref=1.0,
+                   neighbours=[(2.0, 0.0, 0, 0, 0.3, 1, 4), (0.0, 3.0, 0, 0, 0.3, 1, 5)])
+    f = build_features(obs, FeatureSpec(k_comm=2))
+    replies = IntentReplies(goal=np.array([[[3.0, 4.0], [-1.0, 0.0]]]), v_pref=np.array([[1.0, 1.0]]),
+                            heading=np.array([[0.0, 0.0]]), ok=np.array([[True, True]]))
+    links = np.array([[True, False]])
+    paper, mask = comm_states(obs, f, replies, links)
+    rich, rich_mask = comm_states(obs, f, replies, links, comm_goal=True)
+    assert paper.shape == (1, 2, COMM_DIM) and rich.shape == (1, 2, comm_dim(True)) == (1, 2, 12)
+    np.testing.assert_array_equal(rich_mask, mask)
+    np.testing.assert_array_equal(rich[..., :COMM_DIM], paper)  # the paper's 10 values are unchanged
+    np.testing.assert_allclose(rich[0, 0, COMM_DIM:], [4.0, -3.0], atol=1e-12)  # g_j - p_i = (3, 4) world
+    np.testing.assert_array_equal(rich[0, 1], 0.0)  # not linked: nothing, the goal included
+    assert FeatureSpec(comm_goal=True).to_dict()["comm_goal"] is True

@@ -74,6 +74,39 @@ def _run(policy: Policy, scen: list[Scenario], seed: int = 0):
     return run_episodes(scen, policy, seed=seed)
 
 
+def test_comm_goal_model_reads_the_same_communicated_state_as_training(tmp_path):
+    """A model with the neighbour's goal in its communicated state (DESIGN §3 experiment): the runtime policy
+    feeds the same 12 values the training code builds, from real engine replies."""
+    torch = pytest.importorskip("torch")
+    from dmca.agent.features import comm_states
+    from dmca.training.export import export_onnx
+    from dmca.training.model import DMCANet, NetConfig
+
+    torch.manual_seed(1)
+    net = DMCANet(NetConfig(nav_layers=(32,), lstm_hidden=8, comm_goal=True)).eval()
+    export_onnx(net, tmp_path, "g", {})
+    pol = OnnxDmcaPolicy(tmp_path / "g.json", link_rule="broadcast")
+    assert pol.spec.comm_goal
+    engine = BatchedEngine([_crowd()])
+    obs = engine.observation
+    feat = pol.features(obs)
+    asked = pol.select_links(feat)
+    replies = engine.lookup(feat.cand_ids, asked)
+    pol.decide(obs, feat, replies, asked)
+    comm, made = comm_states(obs, feat, replies, asked, comm_goal=True)
+    assert comm.shape[-1] == 12 and made.any()
+    with torch.no_grad():
+        ref, _ = net(*(torch.as_tensor(a, dtype=torch.float32) for a in
+                       (feat.ego, feat.obs, feat.obs_mask, comm, made)))
+    np.testing.assert_allclose(pol.last_logits, ref.numpy(), atol=1e-4)
+    # Fed the paper's 10 values instead, the graph refuses: the spec travels with the model.
+    arrays = {"ego": feat.ego, "obs": feat.obs, "obs_mask": feat.obs_mask, "comm": comm[..., :10],
+              "comm_mask": made}
+    feed = {n: np.ascontiguousarray(arrays[n], dtype=t) for n, t in pol._policy_in}
+    with pytest.raises(Exception, match="comm"):
+        pol._policy.run(None, feed)
+
+
 @pytest.mark.parametrize("rule", ["learned", "none", "broadcast", "distance:3.5"])
 def test_drives_engine_links_only_to_candidates(model_dir, rule):
     pol = Recorder(OnnxDmcaPolicy(model_dir / "u.json", link_rule=rule))

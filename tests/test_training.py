@@ -147,6 +147,7 @@ def test_shipped_configs_load(path):
     ('curriculum = "hardest"\n', "curriculum must be one of mixed, dense"),
     ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be 'orca' or 'bvc'"),
     ("anchor_kl_coef = 0.1\n", "needs init_checkpoint"),
+    ("comm_goal = true\ncommunicate = false\n", "comm_goal needs communicate"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
@@ -380,3 +381,25 @@ def test_anchor_kl_holds_the_update_near_the_start():
     held_a, held_l = drift(20.0)
     assert held_a < 0.5 * free_a, (held_a, free_a)
     assert held_l < free_l, (held_l, free_l)
+
+
+def test_comm_goal_fine_tune_starts_from_the_same_policy(tmp_path):
+    """A comm_goal run widens its paper-width start with zero weights: the first rollout is the start's own."""
+    from dmca.training.train import init_state
+
+    base = TrainConfig(nav_layers=[32, 32], seed=3)
+    torch.manual_seed(0)
+    start = make_net(base)
+    path = tmp_path / "start.pt"
+    torch.save({"model": start.state_dict()}, path)  # the trainer's format, as init_checkpoint reads it
+    wide_cfg = TrainConfig(nav_layers=[32, 32], seed=3, comm_goal=True, init_checkpoint=str(path))
+    wide = make_net(wide_cfg)
+    wide.load_state_dict(init_state(wide_cfg))
+    assert wide.comm_lstm.weight_ih.shape[1] == 12
+    scen = [build("swap", n=4, trial=0), build("circle", n=6, trial=1)]
+    a, sa = rollout(start, scen, 60, 0.99, 0.95, 0.0, torch.Generator().manual_seed(7))
+    b, sb = rollout(wide, scen, 60, 0.99, 0.95, 0.0, torch.Generator().manual_seed(7))
+    assert b.comm.shape[-1] == 12 and a.comm.shape[-1] == 10
+    assert torch.equal(a.action, b.action) and torch.equal(a.links, b.links)
+    assert sa.links_per_agent_step == sb.links_per_agent_step > 0
+    assert bool((b.comm[..., 10:] != 0).any())  # the goals were communicated, and ignored so far

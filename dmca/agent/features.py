@@ -18,6 +18,13 @@ FEATURE_SPEC_VERSION = 1
 EGO_DIM = 4
 OBS_DIM = 7
 COMM_DIM = 10
+COMM_GOAL_DIM = 2
+"""Extra communicated values of the richer variant: the neighbour's goal position in the ego frame."""
+
+
+def comm_dim(comm_goal: bool) -> int:
+    """Width of one communicated state: 10 (paper), 12 with the neighbour's goal (DESIGN §3 experiment)."""
+    return COMM_DIM + (COMM_GOAL_DIM if comm_goal else 0)
 
 
 @dataclass(frozen=True)
@@ -33,6 +40,9 @@ class FeatureSpec:
     neighbor_radius: float = 6.0
     """Communication candidates lie within this centre distance, metres (DESIGN §3 r_neighbor)."""
     version: int = FEATURE_SPEC_VERSION
+    comm_goal: bool = False
+    """Append the linked neighbour's goal position, in the ego frame (m), to its communicated state
+    (DESIGN §3's richer variant, an experiment; the paper's 10 values when False)."""
 
     def to_dict(self) -> dict:
         return {
@@ -41,6 +51,7 @@ class FeatureSpec:
             "sense_radius": self.sense_radius,
             "neighbor_radius": self.neighbor_radius,
             "version": self.version,
+            "comm_goal": self.comm_goal,
         }
 
 
@@ -132,20 +143,25 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     return Features(ego, seq, seq_mask, cand, cand_mask, cand_ids, theta)
 
 
-def comm_states(obs: Observation, feat: Features, replies: IntentReplies, links: np.ndarray) -> tuple[
-    np.ndarray, np.ndarray
-]:
-    """Communicated states ``[s_obs_j, |g_j - p_i|, v_pref_j - v_pref_i, wrap(psi_j - psi_i)]`` (paper eq.).
+def comm_states(
+    obs: Observation, feat: Features, replies: IntentReplies, links: np.ndarray, comm_goal: bool = False
+) -> tuple[np.ndarray, np.ndarray]:
+    """Communicated states ``[s_obs_j, |g_j - p_i|, v_pref_j - v_pref_i, wrap(psi_j - psi_i)]`` (paper eq.),
+    followed with ``comm_goal`` by ``g_j - p_i`` in the ego frame (x towards the own goal).
 
-    Returns ``(comm (A, k_comm, 10), comm_mask (A, k_comm))`` in candidate order (nearest first); a slot
-    counts only if it was linked *and* answered. Unlinked slots are zero.
+    Returns ``(comm (A, k_comm, 10 or 12), comm_mask (A, k_comm))`` in candidate order (nearest first); a
+    slot counts only if it was linked *and* answered. Unlinked slots are zero.
     """
     mask = links & replies.ok & feat.cand_mask
     to_goal = replies.goal - obs.pos[:, None, :]
-    comm = np.empty(feat.cand.shape[:2] + (COMM_DIM,))  # filled in place, as in build_features
+    comm = np.empty(feat.cand.shape[:2] + (comm_dim(comm_goal),))  # filled in place, as in build_features
     comm[..., :OBS_DIM] = feat.cand
     comm[..., OBS_DIM] = np.hypot(to_goal[..., 0], to_goal[..., 1])
     comm[..., OBS_DIM + 1] = replies.v_pref - obs.v_pref[:, None]
     comm[..., OBS_DIM + 2] = wrap_angle(replies.heading - obs.heading[:, None])
+    if comm_goal:
+        c, s = np.cos(feat.goal_angle)[:, None], np.sin(feat.goal_angle)[:, None]
+        comm[..., COMM_DIM] = c * to_goal[..., 0] + s * to_goal[..., 1]
+        comm[..., COMM_DIM + 1] = -s * to_goal[..., 0] + c * to_goal[..., 1]
     comm = np.where(mask[..., None], comm, 0.0)
     return comm, mask

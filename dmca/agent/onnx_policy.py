@@ -149,6 +149,7 @@ class OnnxDmcaPolicy(Policy):
         self.spec = FeatureSpec(
             k_obs=int(fs["k_obs"]), k_comm=int(fs["k_comm"]), sense_radius=float(fs["sense_radius"]),
             neighbor_radius=float(fs["neighbor_radius"]), version=int(fs["version"]),
+            comm_goal=bool(fs.get("comm_goal", False)),
         )
         net = self.card.get("net_config") or {}
         if not bool(net.get("communicate", True)):
@@ -211,7 +212,7 @@ class OnnxDmcaPolicy(Policy):
         feat = features
         A, C = feat.cand_mask.shape
         asked = np.asarray(links, dtype=bool) & feat.cand_mask
-        comm, made = comm_states(obs, feat, replies, asked)
+        comm, made = comm_states(obs, feat, replies, asked, self.spec.comm_goal)
         if A == 0:
             logits = np.zeros((0, N_ACTIONS), dtype=np.float32)
             value = np.zeros((0,), dtype=np.float32)

@@ -32,6 +32,9 @@ class TrainConfig:
     """Hidden widths of the navigation MLP (paper: 1024-512-512-256; smaller only for quick tests)."""
     communicate: bool = True
     """Whether the policy selects links and reads communicated states (False for ga3c)."""
+    comm_goal: bool = False
+    """Add the linked neighbour's goal position (ego frame) to its communicated state (DESIGN §3 experiment);
+    an init_checkpoint without it is widened with zero weights, so training starts from the same policy."""
     init_checkpoint: str = ""
     """Start from this checkpoint's weights (e.g. DMCA-LC continues DMCA); empty: fresh init + warm start."""
     lambda_comm: float = 0.0
@@ -144,6 +147,8 @@ class TrainConfig:
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
+        if cfg.comm_goal and not cfg.communicate:
+            raise UserError(f"config {p}: comm_goal needs communicate = true (it widens the communicated state)")
         if cfg.encoder not in ("attention", "lstm"):
             raise UserError(f"config {p}: encoder must be 'attention' or 'lstm', got {cfg.encoder!r}")
         return cfg

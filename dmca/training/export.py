@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dmca.agent.features import COMM_DIM, EGO_DIM, FEATURE_SPEC_VERSION, OBS_DIM, FeatureSpec
+from dmca.agent.features import EGO_DIM, FEATURE_SPEC_VERSION, OBS_DIM, FeatureSpec, comm_dim
 from dmca.training.model import DMCANet
 
 CARD_FORMAT = 1
@@ -136,9 +136,10 @@ class _PolicyGraph(nn.Module):
 
 
 def random_inputs(
-    batch: int, k_obs: int, k_comm: int, rng: np.random.Generator, mask: str = "random"
+    batch: int, k_obs: int, k_comm: int, rng: np.random.Generator, mask: str = "random", comm_goal: bool = False
 ) -> dict[str, np.ndarray]:
-    """Plausible raw feature inputs for both graphs; ``mask`` is ``"empty"``, ``"full"`` or ``"random"``."""
+    """Plausible raw feature inputs for both graphs; ``mask`` is ``"empty"``, ``"full"`` or ``"random"``;
+    ``comm_goal``: communicated states of the richer variant (the neighbour's goal, ego frame, appended)."""
     L = 1 + k_obs
     obs = np.concatenate(
         [
@@ -156,7 +157,8 @@ def random_inputs(
             rng.uniform(0, 15, (batch, k_comm, 1)),
             rng.uniform(-0.5, 0.5, (batch, k_comm, 1)),
             rng.uniform(-np.pi, np.pi, (batch, k_comm, 1)),
-        ],
+        ]
+        + ([rng.uniform(-15, 15, (batch, k_comm, 2))] if comm_goal else []),
         axis=-1,
     )
     ego = np.stack(
@@ -274,7 +276,7 @@ def verify_parity(
     worst = {"p_link": 0.0, "logits": 0.0, "value": 0.0}
     for b in batches:
         for mask in ("empty", "full", "random"):
-            x = random_inputs(b, cfg.k_obs, cfg.k_comm, rng, mask)
+            x = random_inputs(b, cfg.k_obs, cfg.k_comm, rng, mask, cfg.comm_goal)
             t = {k: torch.from_numpy(v) for k, v in x.items()}
             p_ref = net.p_link(t["cand"]).numpy()
             lg_ref, v_ref = (y.numpy() for y in net(*(t[k] for k in POLICY_INPUTS)))
@@ -376,11 +378,13 @@ def export_onnx(
         raise ValueError(f"model name {name!r} must be letters, digits, '_', '.', '-' (no path)")
     _split_extra(card_extra)
     cfg = net.config
-    spec = feature_spec if feature_spec is not None else FeatureSpec(k_obs=cfg.k_obs, k_comm=cfg.k_comm)
-    if (spec.k_obs, spec.k_comm) != (cfg.k_obs, cfg.k_comm):
+    spec = feature_spec if feature_spec is not None else FeatureSpec(
+        k_obs=cfg.k_obs, k_comm=cfg.k_comm, comm_goal=cfg.comm_goal
+    )
+    if (spec.k_obs, spec.k_comm, spec.comm_goal) != (cfg.k_obs, cfg.k_comm, cfg.comm_goal):
         raise ValueError(
-            f"feature spec k_obs/k_comm {spec.k_obs}/{spec.k_comm} differ from the net's "
-            f"{cfg.k_obs}/{cfg.k_comm}"
+            f"feature spec k_obs/k_comm/comm_goal {spec.k_obs}/{spec.k_comm}/{spec.comm_goal} differ from the "
+            f"net's {cfg.k_obs}/{cfg.k_comm}/{cfg.comm_goal}"
         )
     if spec.version != FEATURE_SPEC_VERSION:
         raise ValueError(f"feature spec version {spec.version} is not the builder's {FEATURE_SPEC_VERSION}")
@@ -394,9 +398,9 @@ def export_onnx(
     t0 = time.perf_counter()
     try:
         B = 3  # an example batch > 1 so the batch axis is not specialised
-        ex = random_inputs(B, cfg.k_obs, cfg.k_comm, np.random.default_rng(0), "random")
+        ex = random_inputs(B, cfg.k_obs, cfg.k_comm, np.random.default_rng(0), "random", cfg.comm_goal)
         t = {k: torch.from_numpy(v) for k, v in ex.items()}
-        assert t["ego"].shape == (B, EGO_DIM) and t["comm"].shape[-1] == COMM_DIM
+        assert t["ego"].shape == (B, EGO_DIM) and t["comm"].shape[-1] == comm_dim(cfg.comm_goal)
         policy_args = tuple(t[k] for k in POLICY_INPUTS)
         diff: dict[str, float] = {}
         for legacy_only in (False, True):

@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dmca.agent.features import COMM_DIM, EGO_DIM, OBS_DIM
+from dmca.agent.features import EGO_DIM, OBS_DIM, comm_dim
 from dmca.sim_world.dynamics import N_ACTIONS
 
 CHECKPOINT_FORMAT = 1
@@ -48,6 +48,9 @@ OBS_SCALE = (10.0, 10.0, 1.0, 1.0, 0.5, 10.0, 1.0)
 #                 s_obs (7) ..., |g_j - p_i|, v_pref_j - v_pref_i, wrap(psi_j - psi_i)
 COMM_OFFSET = OBS_OFFSET + (0.0, 0.0, 0.0)
 COMM_SCALE = OBS_SCALE + (10.0, 0.5, math.pi)
+#                 ... and with comm_goal: the neighbour's goal, ego frame (x, y), spans ~the arena -> /10
+COMM_GOAL_OFFSET = (0.0, 0.0)
+COMM_GOAL_SCALE = (10.0, 10.0)
 
 ENCODERS = ("attention", "lstm")
 
@@ -82,6 +85,9 @@ class NetConfig:
     """Observed neighbours per agent (sequence length is ``1 + k_obs``)."""
     k_comm: int = 3
     """Communication candidate slots per agent."""
+    comm_goal: bool = False
+    """The communicated state also holds the neighbour's goal in the ego frame (12 values, not 10;
+    DESIGN §3 experiment, ``FeatureSpec.comm_goal``)."""
 
     def __post_init__(self) -> None:
         self.nav_layers = tuple(int(x) for x in self.nav_layers)
@@ -140,8 +146,9 @@ class DMCANet(nn.Module):
         self.register_buffer("ego_scale", torch.tensor(EGO_SCALE, dtype=torch.float32))
         self.register_buffer("obs_offset", torch.tensor(OBS_OFFSET, dtype=torch.float32))
         self.register_buffer("obs_scale", torch.tensor(OBS_SCALE, dtype=torch.float32))
-        self.register_buffer("comm_offset", torch.tensor(COMM_OFFSET, dtype=torch.float32))
-        self.register_buffer("comm_scale", torch.tensor(COMM_SCALE, dtype=torch.float32))
+        goal_off, goal_scale = (COMM_GOAL_OFFSET, COMM_GOAL_SCALE) if cfg.comm_goal else ((), ())
+        self.register_buffer("comm_offset", torch.tensor(COMM_OFFSET + goal_off, dtype=torch.float32))
+        self.register_buffer("comm_scale", torch.tensor(COMM_SCALE + goal_scale, dtype=torch.float32))
 
         lh = cfg.link_hidden
         self.link_mlp = nn.Sequential(
@@ -161,7 +168,7 @@ class DMCANet(nn.Module):
             self.obs_lstm = nn.LSTMCell(OBS_DIM, cfg.lstm_hidden)
             e_o_dim = cfg.lstm_hidden
         if cfg.communicate:
-            self.comm_lstm = nn.LSTMCell(COMM_DIM, cfg.lstm_hidden)
+            self.comm_lstm = nn.LSTMCell(comm_dim(cfg.comm_goal), cfg.lstm_hidden)
         e_c_dim = cfg.lstm_hidden if cfg.communicate else 0
 
         layers: list[nn.Module] = []
@@ -205,7 +212,7 @@ class DMCANet(nn.Module):
         return _unrolled_lstm(self.obs_lstm, xs, ws, self.config.lstm_hidden)
 
     def aggregate(self, comm: torch.Tensor, comm_weight: torch.Tensor) -> torch.Tensor:
-        """(B, C, 10) raw comm states (nearest first) and (B, C) weights in [0, 1] -> ``e_c`` (B, hidden)."""
+        """(B, C, 10 or 12) raw comm states (nearest first) and (B, C) weights in [0, 1] -> ``e_c`` (B, hidden)."""
         x = (comm - self.comm_offset) / self.comm_scale
         w = comm_weight.to(x.dtype)
         xs = list(x.unbind(1))[::-1]  # nearest last
@@ -231,6 +238,24 @@ class DMCANet(nn.Module):
         parts = [(ego - self.ego_offset) / self.ego_scale, e_o] + ([] if e_c is None else [e_c])
         z = self.nav(torch.cat(parts, dim=-1))
         return self.policy_head(z), self.value_head(z).squeeze(-1)
+
+
+def widen_for_comm_goal(state: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A state dict of a paper-width net (10 communicated values) for a ``comm_goal`` net (12).
+
+    The aggregation LSTM's input weights for the two new values are zero and the normalisation buffers gain
+    the goal's, so the widened net computes exactly what the original did until training moves those
+    weights: a fine-tune with the richer state starts from the model it sets out to improve. A state that
+    is already wide (or has no aggregation LSTM) is returned unchanged.
+    """
+    w = state.get("comm_lstm.weight_ih")
+    if w is None or w.shape[1] != len(COMM_SCALE):
+        return dict(state)
+    out = dict(state)
+    out["comm_lstm.weight_ih"] = torch.cat([w, w.new_zeros(w.shape[0], len(COMM_GOAL_SCALE))], dim=1)
+    out["comm_offset"] = torch.cat([state["comm_offset"], torch.tensor(COMM_GOAL_OFFSET, dtype=w.dtype)])
+    out["comm_scale"] = torch.cat([state["comm_scale"], torch.tensor(COMM_GOAL_SCALE, dtype=w.dtype)])
+    return out
 
 
 # -- links as stochastic choices ---------------------------------------------------------------------------
@@ -307,4 +332,5 @@ __all__ = [
     "link_log_prob",
     "save_checkpoint",
     "load_checkpoint",
+    "widen_for_comm_goal",
 ]

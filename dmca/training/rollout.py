@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dmca.agent.features import Features, build_features, comm_states
+from dmca.agent.features import Features, build_features, comm_dim, comm_states
 from dmca.agent.policy import PolicyOutput
 from dmca.sim_world.dynamics import ACTIONS, discrete_to_command
 from dmca.sim_world.engine import BatchedEngine
@@ -105,6 +105,7 @@ def rollout(
     action in ``Samples.bc_label`` (-1 elsewhere) for the auxiliary imitation loss of PPO.
     """
     communicate = bool(getattr(net.config, "communicate", True))
+    comm_goal = bool(getattr(net.config, "comm_goal", False))
     engine = BatchedEngine(scenarios, record=False)
     engine.max_steps = np.minimum(engine.max_steps, max_steps)
     B, N = engine.B, engine.N
@@ -132,7 +133,7 @@ def rollout(
                 links_t = torch.zeros(cm.shape, dtype=torch.bool)
             links = links_t.numpy()
             replies = engine.lookup(feat.cand_ids, links)
-            comm, cmask = comm_states(obs, feat, replies, links)
+            comm, cmask = comm_states(obs, feat, replies, links, comm_goal)
             comm_t = torch.as_tensor(comm, dtype=torch.float32)
             logits, value = net(ego, ob, om, comm_t, torch.as_tensor(cmask, dtype=torch.float32))
             if expert is not None:
@@ -190,7 +191,7 @@ def rollout(
         feat = build_features(obs)
         ego, ob, om, cand, cm = to_tensors(feat)
         with torch.no_grad():
-            z = torch.zeros(cm.shape + (10,))
+            z = torch.zeros(cm.shape + (comm_dim(comm_goal),))
             _, value = net(ego, ob, om, z, torch.zeros(cm.shape))
         boot[cut] = value.numpy()
     T = len(V)
@@ -233,6 +234,7 @@ def rollout(
 def evaluate_greedy(net: torch.nn.Module, scenarios: list[Scenario]) -> dict:
     """Greedy actions and p_link > 0.5 links on full-length episodes: success, collisions, time, links."""
     communicate = bool(getattr(net.config, "communicate", True))
+    comm_goal = bool(getattr(net.config, "comm_goal", False))
     engine = BatchedEngine(scenarios, record=False)
     links_total = 0
     steps_total = 0
@@ -247,7 +249,7 @@ def evaluate_greedy(net: torch.nn.Module, scenarios: list[Scenario]) -> dict:
             else:
                 links = np.zeros(cm.shape, dtype=bool)
             replies = engine.lookup(feat.cand_ids, links)
-            comm, cmask = comm_states(obs, feat, replies, links)
+            comm, cmask = comm_states(obs, feat, replies, links, comm_goal)
             logits, _ = net(ego, ob, om, torch.as_tensor(comm, dtype=torch.float32),
                             torch.as_tensor(cmask, dtype=torch.float32))
         act = logits.argmax(-1).numpy()

@@ -36,7 +36,7 @@ from dmca.signals import on_stop_signals
 from dmca.sim_world.dynamics import N_ACTIONS
 from dmca.training.config import TrainConfig
 from dmca.training.curriculum import imitation_batch, training_batch, validation_set
-from dmca.training.model import DMCANet, NetConfig
+from dmca.training.model import DMCANet, NetConfig, widen_for_comm_goal
 from dmca.training.rollout import Samples, evaluate_greedy, link_logp, rollout
 
 LOG_FIELDS = ["iteration", "phase", "wall_s", "agent_steps", "rollout_s", "update_s", "mean_return",
@@ -70,7 +70,14 @@ class Progress:
 
 def make_net(cfg: TrainConfig) -> DMCANet:
     torch.manual_seed(cfg.seed)
-    return DMCANet(NetConfig(encoder=cfg.encoder, communicate=cfg.communicate, nav_layers=tuple(cfg.nav_layers)))
+    return DMCANet(NetConfig(encoder=cfg.encoder, communicate=cfg.communicate, nav_layers=tuple(cfg.nav_layers),
+                             comm_goal=cfg.comm_goal))
+
+
+def init_state(cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """init_checkpoint's weights for this run's net (widened, function-preserving, for comm_goal)."""
+    state = torch.load(cfg.init_checkpoint, weights_only=False)["model"]
+    return widen_for_comm_goal(state) if cfg.comm_goal else state
 
 
 @torch.no_grad()
@@ -298,8 +305,7 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         if log_path.exists():
             log_path.unlink()
         if cfg.init_checkpoint:
-            ck = torch.load(cfg.init_checkpoint, weights_only=False)
-            net.load_state_dict(ck["model"])
+            net.load_state_dict(init_state(cfg))
             log(f"initialised from {cfg.init_checkpoint}")
         elif cfg.bc_episodes > 0:
             warm_start(net, cfg, gen, log)
@@ -319,7 +325,7 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
     anchor = None
     if cfg.anchor_kl_coef > 0:  # rebuilt from the file on resume, so a resumed run pulls towards the same point
         anchor = make_net(cfg)
-        anchor.load_state_dict(torch.load(cfg.init_checkpoint, weights_only=False)["model"])
+        anchor.load_state_dict(init_state(cfg))
         anchor.requires_grad_(False)
     end_iter = cfg.iterations if max_iterations is None else min(cfg.iterations, start_iter + max_iterations)
     bar = Progress(end_iter, "ppo", start=start_iter, deadline_s=cfg.wall_time_h * 3600 - wall_before)
