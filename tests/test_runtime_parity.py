@@ -126,3 +126,21 @@ def test_distributed_lockstep_equals_in_process(tmp_path: Path, scenario: str, n
     print(
         f"{scenario}: distributed == per-agent reference (|dp| = {diff}); batched reference differs by {bd}"
     )
+
+
+def test_comm_goal_model_runs_distributed_with_parity(tmp_path: Path):
+    """A model whose communicated state holds the neighbour's goal (DESIGN §3 experiment): the goals that
+    arrive over Zenoh build the same 12 values as the in-process engine's replies, tick for tick."""
+    torch = pytest.importorskip("torch")
+    from dmca.training.export import export_onnx
+    from dmca.training.model import DMCANet, NetConfig
+
+    torch.manual_seed(4)
+    export_onnx(DMCANet(NetConfig(nav_layers=(64,), comm_goal=True)), tmp_path / "model", "goal", {})
+    model = str(tmp_path / "model" / "goal.json")
+    summary = launch(tmp_path / "run", "circle", 6, model, "broadcast", 120)
+    assert summary["messages"]["queries_failed"] == 0 and summary["messages"]["links"] > 0
+    ref = reference(build("circle", n=6), model, "broadcast", per_agent=True, max_steps=120)
+    diff, same_links = compare(ref, tmp_path / "run")
+    assert diff < 1e-9, f"trajectories differ by {diff}"
+    assert same_links
