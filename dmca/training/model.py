@@ -48,9 +48,12 @@ OBS_SCALE = (10.0, 10.0, 1.0, 1.0, 0.5, 10.0, 1.0)
 #                 s_obs (7) ..., |g_j - p_i|, v_pref_j - v_pref_i, wrap(psi_j - psi_i)
 COMM_OFFSET = OBS_OFFSET + (0.0, 0.0, 0.0)
 COMM_SCALE = OBS_SCALE + (10.0, 0.5, math.pi)
-#                 ... and with comm_goal: the neighbour's goal, ego frame (x, y), spans ~the arena -> /10
+#                 ... and with comm_goal: the neighbour's goal, ego frame (x, y), in metres -> /1. Not /10 like the
+# other positions: the goal columns start at zero weight in a fine-tune (widen_for_comm_goal), and Adam moves a
+# weight by about lr per step whatever its input's size, so the input's size sets how fast the new input can
+# come into use; at /10 and lr 3e-5 the columns reached 1 % of the others' size in 30 iterations (stage 8b).
 COMM_GOAL_OFFSET = (0.0, 0.0)
-COMM_GOAL_SCALE = (10.0, 10.0)
+COMM_GOAL_SCALE = (1.0, 1.0)
 
 ENCODERS = ("attention", "lstm")
 
