@@ -203,6 +203,15 @@ def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     assert max(len(s.starts) for s in batch if s.name.startswith("circle")) == 30
 
 
+def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():
+    from dmca.training.curriculum import training_batch
+
+    batch = training_batch(7, 256, 3, phase1_iters=0, max_agents=30, curriculum="no_circles")
+    circles = [s for s in batch if s.name.startswith("circle")]
+    assert circles and max(len(s.starts) for s in circles) <= 4
+    assert max(len(s.starts) for s in batch if s.name.startswith("swap")) == 30
+
+
 def test_average_checkpoints_is_the_mean_of_the_weights(tmp_path):
     cfg = _small(tmp_path, bc_episodes=0, iterations=2, checkpoint_every=1, keep_snapshots=True)
     run = train(cfg)

@@ -65,7 +65,20 @@ PHASE6 = [
     ("obstacle_swap", (8,), (None,), 0.25),
     ("formation", (9,), (None,), 0.25),
 ]
-CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6}
+# Eighth stage, an experiment: in the 30-agent swap the learned policy sends the outer rows round the ends of the
+# columns, as it turns the circle into a roundabout, where ORCA weaves the columns through each other. No circle
+# above the small ones of phase 1 (a quarter of every batch), so nothing rewards the roundabout for a while.
+PHASE8_NO_CIRCLES = [
+    ("swap", (4, 6, 10, 14), (0.5,), 1.5),
+    ("swap", (20, 24, 30), (0.5,), 4.0),
+    ("random", (8, 12, 16, 20, 24, 30), (None,), 1.5),
+    ("selcomm_random", (8, 16, 24), (None,), 0.5),
+    ("group_swap", (12,), (None,), 0.5),
+    ("obstacle_swap", (8,), (None,), 0.5),
+    ("formation", (9, 16), (None,), 0.5),
+]
+CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
+             "no_circles": PHASE8_NO_CIRCLES}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
