@@ -65,9 +65,9 @@ PHASE6 = [
     ("obstacle_swap", (8,), (None,), 0.25),
     ("formation", (9,), (None,), 0.25),
 ]
-# Eighth stage, an experiment: in the 30-agent swap the learned policy sends the outer rows round the ends of the
-# columns, as it turns the circle into a roundabout, where ORCA weaves the columns through each other. No circle
-# above the small ones of phase 1 (a quarter of every batch), so nothing rewards the roundabout for a while.
+# Eighth stage, an experiment: in the 30-agent swap the learned policy splits the columns round their ends where
+# ORCA weaves them through each other; is it a habit the circles teach? No circle above the small ones of phase 1
+# (a quarter of every batch). (Stage 8c: 45 iterations of it did not change the split; RESULTS.md §7.)
 PHASE8_NO_CIRCLES = [
     ("swap", (4, 6, 10, 14), (0.5,), 1.5),
     ("swap", (20, 24, 30), (0.5,), 4.0),
