@@ -30,7 +30,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dmca.agent.features import EGO_DIM, OBS_DIM, comm_dim
+from dmca.agent.features import COMM_DIM, COMM_GOAL_DIM, EGO_DIM, OBS_DIM, comm_dim
 from dmca.sim_world.dynamics import N_ACTIONS
 
 CHECKPOINT_FORMAT = 1
@@ -54,6 +54,7 @@ COMM_SCALE = OBS_SCALE + (10.0, 0.5, math.pi)
 # come into use; at /10 and lr 3e-5 the columns reached 1 % of the others' size in 30 iterations (stage 8b).
 COMM_GOAL_OFFSET = (0.0, 0.0)
 COMM_GOAL_SCALE = (1.0, 1.0)
+assert len(COMM_SCALE) == COMM_DIM and len(COMM_GOAL_SCALE) == COMM_GOAL_DIM  # one width, from the feature builder
 
 ENCODERS = ("attention", "lstm")
 
@@ -252,10 +253,10 @@ def widen_for_comm_goal(state: dict[str, torch.Tensor]) -> dict[str, torch.Tenso
     is already wide (or has no aggregation LSTM) is returned unchanged.
     """
     w = state.get("comm_lstm.weight_ih")
-    if w is None or w.shape[1] != len(COMM_SCALE):
+    if w is None or w.shape[1] != COMM_DIM:
         return dict(state)
     out = dict(state)
-    out["comm_lstm.weight_ih"] = torch.cat([w, w.new_zeros(w.shape[0], len(COMM_GOAL_SCALE))], dim=1)
+    out["comm_lstm.weight_ih"] = torch.cat([w, w.new_zeros(w.shape[0], COMM_GOAL_DIM)], dim=1)
     out["comm_offset"] = torch.cat([state["comm_offset"], torch.tensor(COMM_GOAL_OFFSET, dtype=w.dtype)])
     out["comm_scale"] = torch.cat([state["comm_scale"], torch.tensor(COMM_GOAL_SCALE, dtype=w.dtype)])
     return out
