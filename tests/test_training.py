@@ -70,6 +70,40 @@ def test_same_seed_same_rollout():
     assert not (len(a) == len(c) and torch.equal(a.action, c.action))
 
 
+
+def test_cut_off_agents_bootstrap_with_their_communicated_states():
+    """An agent cut off by the step limit is valued in its next state with the states its links bring in,
+    as every other step's value is; with nothing communicated it would be valued in a different state."""
+    from dmca.agent.features import build_features, comm_states
+    from dmca.agent.orca import OrcaPolicy
+    from dmca.sim_world.dynamics import discrete_to_command
+    from dmca.sim_world.engine import BatchedEngine
+
+    torch.manual_seed(0)
+    net = make_net(TrainConfig(nav_layers=[32, 32]))
+    scen = build("circle", n=6, trial=0)  # neighbours 5 m apart: each has candidates within 6 m
+    gamma = 0.9
+    # One step under the expert with every candidate linked: all agents are cut off, ret = 0 + gamma * V(s1).
+    s, _ = rollout(net, [scen], 1, gamma, 0.95, 0.0, torch.Generator().manual_seed(0), expert=OrcaPolicy(),
+                   random_link_p=1.0)
+    engine = BatchedEngine([build("circle", n=6, trial=0)], record=False)
+    rows = np.flatnonzero(engine.active_agents().reshape(-1))
+    speed, dpsi = discrete_to_command(s.action.numpy(), engine.observation.take(rows).v_pref)
+    engine.apply(rows, speed, dpsi)
+    obs = engine.observation.take(rows)
+    feat = build_features(obs)
+    links = feat.cand_mask.copy()
+    assert links.any()
+    comm, cmask = comm_states(obs, feat, engine.lookup(feat.cand_ids, links), links, False)
+    f = lambda a: torch.as_tensor(a, dtype=torch.float32)  # noqa: E731
+    with torch.no_grad():
+        _, v_linked = net(f(feat.ego), f(feat.obs), torch.as_tensor(feat.obs_mask), f(comm), f(cmask))
+        _, v_silent = net(f(feat.ego), f(feat.obs), torch.as_tensor(feat.obs_mask), torch.zeros_like(f(comm)),
+                          torch.zeros_like(f(cmask)))
+    assert torch.allclose(s.ret, gamma * v_linked, atol=1e-5), (s.ret, gamma * v_linked)
+    assert (s.ret - gamma * v_silent).abs().max() > 1e-4
+
+
 def test_links_reach_the_network_only_when_selected():
     cfg = TrainConfig(nav_layers=[32, 32])
     s, _ = rollout(make_net(cfg), [build("circle", n=6, trial=0)], 30, 0.99, 0.95, 0.0,

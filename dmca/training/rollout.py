@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from dmca.agent.features import Features, build_features, comm_dim, comm_states
+from dmca.agent.features import Features, build_features, comm_states
 from dmca.agent.policy import PolicyOutput
 from dmca.sim_world.dynamics import ACTIONS, discrete_to_command
 from dmca.sim_world.engine import BatchedEngine
@@ -79,6 +79,27 @@ def expert_action(velocity: np.ndarray, heading: np.ndarray, v_pref: np.ndarray)
     return np.argmin(d, axis=1)
 
 
+def _sampled_step(net, engine: BatchedEngine, obs, feat: Features, tensors: tuple[torch.Tensor, ...],
+                  generator: torch.Generator, random_link_p: float | None, communicate: bool, comm_goal: bool):
+    """One decision of the training policy for ``obs``: links drawn from p_link (or ``random_link_p``), the
+    engine asked for exactly those, the network read with the replies. Returns (link logits or None, links,
+    communicated states, their mask, action logits, value). ``tensors``: ``to_tensors(feat)``."""
+    ego, ob, om, cand, cm = tensors
+    if communicate:
+        ll = net.link_logits(cand)
+        p1 = torch.full(cm.shape, random_link_p) if random_link_p is not None else torch.softmax(ll, dim=-1)[..., 1]
+        links_t = (torch.rand(cm.shape, generator=generator) < p1) & cm
+    else:
+        ll = None
+        links_t = torch.zeros(cm.shape, dtype=torch.bool)
+    links = links_t.numpy()
+    replies = engine.lookup(feat.cand_ids, links)
+    comm, cmask = comm_states(obs, feat, replies, links, comm_goal)
+    comm_t = torch.as_tensor(comm, dtype=torch.float32)
+    logits, value = net(ego, ob, om, comm_t, torch.as_tensor(cmask, dtype=torch.float32))
+    return ll, links_t, comm_t, cmask, logits, value
+
+
 def rollout(
     net: torch.nn.Module,
     scenarios: list[Scenario],
@@ -121,21 +142,8 @@ def rollout(
         feat = build_features(obs)
         ego, ob, om, cand, cm = to_tensors(feat)
         with torch.no_grad():
-            if communicate:
-                ll = net.link_logits(cand)
-                if random_link_p is not None:
-                    p1 = torch.full(cm.shape, random_link_p)
-                else:
-                    p1 = torch.softmax(ll, dim=-1)[..., 1]
-                links_t = (torch.rand(cm.shape, generator=generator) < p1) & cm
-            else:
-                ll = None
-                links_t = torch.zeros(cm.shape, dtype=torch.bool)
-            links = links_t.numpy()
-            replies = engine.lookup(feat.cand_ids, links)
-            comm, cmask = comm_states(obs, feat, replies, links, comm_goal)
-            comm_t = torch.as_tensor(comm, dtype=torch.float32)
-            logits, value = net(ego, ob, om, comm_t, torch.as_tensor(cmask, dtype=torch.float32))
+            ll, links_t, comm_t, cmask, logits, value = _sampled_step(
+                net, engine, obs, feat, (ego, ob, om, cand, cm), generator, random_link_p, communicate, comm_goal)
             if expert is not None:
                 label = expert_action(expert.velocities(obs), obs.heading, obs.v_pref)
                 act_t = torch.as_tensor(label)
@@ -155,7 +163,7 @@ def rollout(
         speed, dpsi = discrete_to_command(act, obs.v_pref)
         prev_goal, prev_col = engine.at_goal.reshape(-1)[rows].copy(), engine.collided.reshape(-1)[rows].copy()
         engine.apply(rows, speed, dpsi, PolicyOutput(speed, dpsi, act, links=cmask, link_ids=feat.cand_ids,
-                                                      asked=links))
+                                                      asked=links_t.numpy()))
         arrived = engine.at_goal.reshape(-1)[rows] & ~prev_goal
         collided = engine.collided.reshape(-1)[rows] & ~prev_col
         gap = engine.gap.reshape(-1)[rows]
@@ -182,17 +190,18 @@ def rollout(
         P.append(p_full)
         TERM.append(t_full)
         IDX.append(i_full)
-    # Bootstrap the value of agents cut off by the step limit.
+    # Bootstrap the value of agents cut off by the step limit, from the state they would decide in next: links
+    # drawn and asked as on every other step, so the value is read with the communicated states it was
+    # trained with (a value read with nothing communicated is a different, unlinked state).
     boot = np.zeros(A_total, dtype=np.float32)
     cut = np.flatnonzero(engine.active_agents().reshape(-1) | (engine.agent_mask & ~engine.at_goal
                                                                  & ~engine.collided).reshape(-1))
     if cut.size:
         obs = engine.observation.take(cut)
         feat = build_features(obs)
-        ego, ob, om, cand, cm = to_tensors(feat)
         with torch.no_grad():
-            z = torch.zeros(cm.shape + (comm_dim(comm_goal),))
-            _, value = net(ego, ob, om, z, torch.zeros(cm.shape))
+            *_, value = _sampled_step(net, engine, obs, feat, to_tensors(feat), generator, random_link_p,
+                                      communicate, comm_goal)
         boot[cut] = value.numpy()
     T = len(V)
     V_, R_, P_, TERM_, IDX_ = (np.stack(x) for x in (V, R, P, TERM, IDX))
