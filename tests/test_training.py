@@ -136,6 +136,28 @@ def test_resume_continues_the_log(tmp_path):
     assert torch.load(run / "last.pt", weights_only=False)["iteration"] == 3
 
 
+
+def test_a_run_stopped_during_the_warm_start_resumes_after_the_last_round_exactly(tmp_path):
+    """Stopped after imitation round 0 of 2, a run keeps that round (weights, data, random streams) and
+    ``--resume`` finishes the warm start with the same weights as a run never stopped."""
+    from dmca.training.train import _StopRequest, _train
+
+    whole = train(_small(tmp_path / "a", iterations=0, bc_rounds=2))
+    cfg = _small(tmp_path / "b", iterations=0, bc_rounds=2)
+    stop = _StopRequest()
+    stop.signal_name = "SIGINT"  # as if signalled during round 0
+    run = _train(cfg, False, None, stop)
+    assert (run / "warm_start.pt").exists() and not (run / "last.pt").exists()
+    assert "imitation stopped by SIGINT after round 0" in (run / "train.log").read_text()
+    train(cfg, resume=True)
+    assert not (run / "warm_start.pt").exists()
+    assert "imitation resumed after round 0" in (run / "train.log").read_text()
+    a = torch.load(whole / "last.pt", weights_only=False)["model"]
+    b = torch.load(run / "last.pt", weights_only=False)["model"]
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_wall_time_stop_skips_no_iteration(tmp_path):
     cfg = _small(tmp_path, bc_episodes=0, iterations=2)
     run = train(cfg)

@@ -198,11 +198,17 @@ def make_teacher(cfg: TrainConfig):
     return teacher
 
 
-def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> None:
+def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log, state_path: Path | None = None,
+               stop=None) -> bool:
     """Imitation of ORCA, each velocity mapped to the nearest discrete action, with DAgger rounds.
 
     Round 0 lets ORCA drive; later rounds let the network drive and keep ORCA's choice as the label, so the
     data covers the states the learner actually reaches. The value head is fitted to Monte Carlo returns.
+
+    With ``state_path``, everything the next round needs (weights, optimiser, both random streams, the data so
+    far) is saved there after each round, and a file already there is continued from, so a run stopped during
+    the warm start loses at most one round. ``stop`` (a :class:`_StopRequest`) ends it after the running round.
+    Returns whether every round is done.
     """
     from dmca.agent.orca import OrcaPolicy
 
@@ -212,7 +218,17 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> Non
     per_round = max(1, cfg.bc_episodes // rounds)
     chunks: list[Samples] = []
     opt = torch.optim.Adam(net.parameters(), lr=cfg.bc_lr)
-    for rnd in range(rounds):
+    first = 0
+    if state_path is not None and state_path.exists():
+        ws = torch.load(state_path, weights_only=False)
+        net.load_state_dict(ws["model"])
+        opt.load_state_dict(ws["optimizer"])
+        gen.set_state(ws["generator"])
+        expert._rng.bit_generator.state = ws["expert_rng"]
+        chunks = [Samples(**c) for c in ws["chunks"]]
+        first = ws["round"] + 1
+        log(f"imitation resumed after round {ws['round']}")
+    for rnd in range(first, rounds):
         scen = imitation_batch(per_round, cfg.seed + 7919 * rnd, cfg.train_scenario)
         bar = Progress(len(scen), f"imitation data, round {rnd}")
         succ = []
@@ -251,11 +267,21 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log) -> Non
                 cnt += 1
             bar.update(ep + 1, f"loss {tot / cnt:.3f} acc {acc / cnt:.3f}")
             log(f"imitation round {rnd} epoch {ep}: loss {tot / cnt:.4f} accuracy {acc / cnt:.3f}")
+        if state_path is not None and rnd + 1 < rounds:
+            ws = {"round": rnd, "model": net.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
+                  "expert_rng": expert._rng.bit_generator.state,
+                  "chunks": [{f: getattr(c, f) for f in Samples.__dataclass_fields__} for c in chunks]}
+            torch.save(ws, state_path.with_suffix(".tmp"))
+            state_path.with_suffix(".tmp").replace(state_path)
+        if stop is not None and stop.signal_name and rnd + 1 < rounds:
+            log(f"imitation stopped by {stop.signal_name} after round {rnd}")
+            return False
+    return True
 
 
 class _StopRequest:
     """SIGINT / SIGTERM during training: finish the running iteration, save ``last.pt``, return (during the
-    imitation warm start, which saves nothing, the stop comes once PPO would begin); a second signal stops at
+    imitation warm start: finish the running round, save ``warm_start.pt``, return); a second signal stops at
     once, unsaved. Installed by :func:`dmca.signals.on_stop_signals`, so ``kill -INT`` also reaches a run
     started in the background."""
 
@@ -283,6 +309,7 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
     run = Path(cfg.out_dir) / cfg.name
     run.mkdir(parents=True, exist_ok=True)
     ckpt_path, best_path, log_path = run / "last.pt", run / "best.pt", run / "log.csv"
+    warm_path = run / "warm_start.pt"  # the imitation rounds done so far, until PPO's first checkpoint
     text_log = open(run / "train.log", "a")
 
     def log(msg: str) -> None:
@@ -308,7 +335,13 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
             net.load_state_dict(init_state(cfg))
             log(f"initialised from {cfg.init_checkpoint}")
         elif cfg.bc_episodes > 0:
-            warm_start(net, cfg, gen, log)
+            if not resume and warm_path.exists():
+                warm_path.unlink()
+            if not warm_start(net, cfg, gen, log, warm_path, stop):
+                print(f"dmca train: stopped by {stop.signal_name} during the imitation warm start; {warm_path} "
+                      "saved, continue with --resume", file=sys.stderr, flush=True)
+                text_log.close()
+                return run
             opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     new_log = not log_path.exists()
     fields = LOG_FIELDS
@@ -337,6 +370,8 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
             ck.update(optimizer=opt.state_dict(), generator=gen.get_state())
         torch.save(ck, path.with_suffix(".tmp"))
         path.with_suffix(".tmp").replace(path)
+        if path == ckpt_path and warm_path.exists():
+            warm_path.unlink()
 
     snap_dir = run / "snapshots"  # for scripts/select_checkpoint.py and scripts/average_checkpoints.py
     done = start_iter  # iterations completed (the next one to run on resume)
