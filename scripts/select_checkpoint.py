@@ -3,8 +3,11 @@
 The trainer's in-loop validation (14 episodes, trials 100-101) is noisy: its success swings by +-0.1 between
 neighbouring checkpoints. This scores every checkpoint given on a larger set of its own (trials 300-301,
 disjoint from validation and from the reported trials 0-19): circle r = 0.5 and swap at N = 4 ... 30, dense
-circle r = 0.2 and random. Score = mean over cells of (success - collision). Results are cached per file in
-the output JSON, so it can be re-run as new checkpoints appear.
+circle r = 0.2 and random. Score = mean over cells of (success - collision). Each cell also keeps its
+makespan (the evaluation's time to goal), and each checkpoint the number of the issue's ten target cells
+(circle r = 0.5 and swap at N = 4 ... 30: SR, CR and, for the circle, time to goal) it passes on these trials,
+``target_cells``. Results are cached per file in the output JSON, so it can be re-run as new checkpoints
+appear.
 
 ``--cells table4`` scores the small circles of the paper's Table 4 instead (r = 0.5, N = 2, 4, 6): a held-out
 replica of the links comparison in RESULTS.md (reported on trials 0-19), to compare the link rates of
@@ -25,6 +28,7 @@ import torch
 
 from dmca.errors import UserError
 from dmca.evaluation.cli import parse_trial_range
+from dmca.evaluation.reproduce import ISSUE3_TARGET, target_checks
 from dmca.sim_world.scenarios import build
 from dmca.training.model import load_checkpoint
 from dmca.training.rollout import evaluate_greedy
@@ -35,6 +39,25 @@ STAGE3_START = 130
 CELLS = ([("circle", n, 0.5) for n in (4, 6, 10, 20, 30)] + [("swap", n, 0.5) for n in (4, 6, 10, 20, 30)]
          + [("circle", n, 0.2) for n in (20, 30)] + [("random", n, None) for n in (10, 20)])
 CELL_SETS = {"selection": CELLS, "table4": [("circle", n, 0.5) for n in (2, 4, 6)]}
+TARGET_GRIDS = {"circle": "circle_r0.5", "swap": "swap"}
+"""Selection cells at r = 0.5 -> the grid of the issue's target (reproduce.ISSUE3_TARGET) they stand for."""
+
+
+def target_cells_passed(cells: dict) -> int | None:
+    """How many of the issue's target cells these held-out cells pass (the evaluation's own check,
+    ``reproduce.target_checks``); None for entries scored before makespans were kept."""
+    passed = 0
+    for scenario, grid in TARGET_GRIDS.items():
+        rows = []
+        for n in ISSUE3_TARGET[grid]["ns"]:
+            c = cells.get(f"{scenario}:{n}:0.5")
+            if c is None or "makespan" not in c:
+                return None
+            ttg = c["makespan"]
+            rows.append({"policy": "candidate", "n_agents": n, "success_rate": c["success_rate"],
+                         "collision_rate": c["collision_rate"], "time_to_goal": None if np.isnan(ttg) else ttg})
+        passed += sum(ch["pass"] for ch in target_checks(rows, ISSUE3_TARGET[grid]))
+    return passed
 
 
 def score(path: Path, trials: tuple[int, ...] = TRIALS, cell_set: str = "selection") -> dict:
@@ -43,11 +66,13 @@ def score(path: Path, trials: tuple[int, ...] = TRIALS, cell_set: str = "selecti
     for name, n, r in CELL_SETS[cell_set]:
         kw = {"n": n} if r is None else {"n": n, "radius": r}
         v = evaluate_greedy(net, [build(name, trial=t, **kw) for t in trials])
-        cells[f"{name}:{n}:{r}"] = {k: v[k] for k in ("success_rate", "collision_rate", "links_per_agent_step")}
+        cells[f"{name}:{n}:{r}"] = {k: v[k] for k in ("success_rate", "collision_rate", "links_per_agent_step",
+                                                       "makespan")}
     sc = float(np.mean([c["success_rate"] - c["collision_rate"] for c in cells.values()]))
     links = float(np.mean([c["links_per_agent_step"] for c in cells.values()]))
     return {"iteration": meta.get("iteration"), "score": sc, "links_per_agent_step": links, "trials": list(trials),
-            "cell_set": cell_set, "cells": cells}
+            "cell_set": cell_set, "cells": cells,
+            "target_cells": target_cells_passed(cells) if cell_set == "selection" else None}
 
 
 def plot(done: dict, path: Path) -> None:
@@ -132,8 +157,10 @@ def main() -> int:
             continue  # cached, same trials and cells (older entries: trials 300-301, selection cells)
         done[p] = score(Path(p), trials, a.cells)
         out.write_text(json.dumps(done, indent=1))
+        tc = done[p].get("target_cells")
         print(f"{p}: iteration {done[p]['iteration']} score {done[p]['score']:.3f} "
-              f"links {done[p]['links_per_agent_step']:.2f}", file=sys.stderr, flush=True)
+              f"links {done[p]['links_per_agent_step']:.2f}" + ("" if tc is None else f" target cells {tc}/10"),
+              file=sys.stderr, flush=True)
     if a.plot:
         plot(done, Path(a.plot))
     best = max(done, key=lambda k: done[k]["score"])

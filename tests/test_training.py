@@ -468,3 +468,26 @@ def test_comm_goal_fine_tune_starts_from_the_same_policy(tmp_path):
     assert torch.equal(a.action, b.action) and torch.equal(a.links, b.links)
     assert sa.links_per_agent_step == sb.links_per_agent_step > 0
     assert bool((b.comm[..., 10:] != 0).any())  # the goals were communicated, and ignored so far
+
+
+def test_select_checkpoint_counts_the_target_cells_by_the_evaluations_own_check():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "select_checkpoint.py"
+    spec = importlib.util.spec_from_file_location("select_checkpoint", path)
+    sel = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(sel)
+    limits = dict(zip((4, 6, 10, 20, 30), (111.1, 113.3, 138.6, 312.4, 343.2)))  # 1.1 x the steps
+    cells = {f"circle:{n}:0.5": {"success_rate": 1.0, "collision_rate": 0.0, "makespan": limits[n] - 0.5}
+             for n in limits}
+    cells.update({f"swap:{n}:0.5": {"success_rate": 1.0, "collision_rate": 0.0, "makespan": float("nan")}
+                  for n in limits})  # the swap target gives no steps
+    cells["random:10:None"] = {"success_rate": 0.0, "collision_rate": 1.0, "makespan": float("nan")}
+    assert sel.target_cells_passed(cells) == 10
+    cells["circle:4:0.5"]["makespan"] = 112.0  # over 1.1 x 101
+    cells["circle:30:0.5"].update(success_rate=0.98, collision_rate=0.02)  # SR meets 0.98, CR not <= 0.01
+    cells["swap:30:0.5"]["success_rate"] = 0.92  # under 0.93
+    cells["circle:20:0.5"]["makespan"] = float("nan")  # not every agent arrived
+    assert sel.target_cells_passed(cells) == 6
+    del cells["swap:4:0.5"]["makespan"]  # an entry scored before makespans were kept
+    assert sel.target_cells_passed(cells) is None
