@@ -204,6 +204,8 @@ def test_shipped_configs_load(path):
     ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be 'orca' or 'bvc'"),
     ("anchor_kl_coef = 0.1\n", "needs init_checkpoint"),
     ("comm_goal = true\ncommunicate = false\n", "comm_goal needs communicate"),
+    ("sample_temperature = 0.0\n", "sample_temperature must be in"),
+    ("sample_temperature = 1.5\n", "sample_temperature must be in"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
@@ -491,3 +493,28 @@ def test_select_checkpoint_counts_the_target_cells_by_the_evaluations_own_check(
     assert sel.target_cells_passed(cells) == 6
     del cells["swap:4:0.5"]["makespan"]  # an entry scored before makespans were kept
     assert sel.target_cells_passed(cells) is None
+
+
+
+def test_sample_temperature_draws_and_scores_the_sharpened_policy():
+    """At temperature T the rollout samples softmax(logits / T) for actions and links, and the stored log-
+    probabilities are those of that distribution (what the PPO ratio divides by); T < 1 picks likelier actions."""
+    from dmca.training.rollout import link_logp
+
+    torch.manual_seed(0)
+    net = make_net(TrainConfig(nav_layers=[32, 32]))
+    with torch.no_grad():  # a fresh net is near uniform, where every temperature looks alike: make it peaked
+        net.policy_head.weight.mul_(30.0)
+        net.link_mlp[-1].weight.mul_(30.0)
+    scen = [build("circle", n=6, trial=0), build("swap", n=4, trial=1)]
+    mean_logp = {}
+    for t in (1.0, 0.4):
+        s, _ = rollout(net, scen, 40, 0.99, 0.95, 0.0, torch.Generator().manual_seed(3), temperature=t)
+        with torch.no_grad():
+            logits, _ = net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float() * s.cand_mask.float())
+            want = torch.log_softmax(logits / t, -1).gather(-1, s.action[:, None]).squeeze(-1)
+            want = want + link_logp(net.link_logits(s.cand) / t, s.links, s.cand_mask)
+        assert torch.allclose(s.logp, want, atol=1e-5)
+        with torch.no_grad():  # the action's own probability under the network's untempered distribution
+            mean_logp[t] = float(torch.log_softmax(logits, -1).gather(-1, s.action[:, None]).mean())
+    assert mean_logp[0.4] > mean_logp[1.0] + 0.1, mean_logp

@@ -74,6 +74,10 @@ class TrainConfig:
     """Passes over each rollout."""
     minibatch: int = 2048
     """Samples per gradient step."""
+    sample_temperature: float = 1.0
+    """Temperature of the actions and links PPO samples and optimises, softmax(logits / T), in (0, 1]: 1 is the
+    network's own distribution; below 1 the trained policy is a sharper one, nearer the greedy policy that
+    evaluation runs (argmax, p_link > 0.5), whose choices T does not change."""
     entropy_coef: float = 0.005
     """Entropy bonus of the action distribution."""
     link_entropy_coef: float = 0.001
@@ -146,6 +150,8 @@ class TrainConfig:
             raise UserError(f"config {p}: aux_bc_teacher must be 'orca' or 'bvc', got {cfg.aux_bc_teacher!r}")
         if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
+        if not 0.0 < cfg.sample_temperature <= 1.0:
+            raise UserError(f"config {p}: sample_temperature must be in (0, 1], got {cfg.sample_temperature}")
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.comm_goal and not cfg.communicate:

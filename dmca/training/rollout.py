@@ -80,13 +80,15 @@ def expert_action(velocity: np.ndarray, heading: np.ndarray, v_pref: np.ndarray)
 
 
 def _sampled_step(net, engine: BatchedEngine, obs, feat: Features, tensors: tuple[torch.Tensor, ...],
-                  generator: torch.Generator, random_link_p: float | None, communicate: bool, comm_goal: bool):
+                  generator: torch.Generator, random_link_p: float | None, communicate: bool, comm_goal: bool,
+                  temperature: float = 1.0):
     """One decision of the training policy for ``obs``: links drawn from p_link (or ``random_link_p``), the
     engine asked for exactly those, the network read with the replies. Returns (link logits or None, links,
-    communicated states, their mask, action logits, value). ``tensors``: ``to_tensors(feat)``."""
+    communicated states, their mask, action logits, value), the logits divided by ``temperature``.
+    ``tensors``: ``to_tensors(feat)``."""
     ego, ob, om, cand, cm = tensors
     if communicate:
-        ll = net.link_logits(cand)
+        ll = net.link_logits(cand) / temperature
         p1 = torch.full(cm.shape, random_link_p) if random_link_p is not None else torch.softmax(ll, dim=-1)[..., 1]
         links_t = (torch.rand(cm.shape, generator=generator) < p1) & cm
     else:
@@ -97,7 +99,7 @@ def _sampled_step(net, engine: BatchedEngine, obs, feat: Features, tensors: tupl
     comm, cmask = comm_states(obs, feat, replies, links, comm_goal)
     comm_t = torch.as_tensor(comm, dtype=torch.float32)
     logits, value = net(ego, ob, om, comm_t, torch.as_tensor(cmask, dtype=torch.float32))
-    return ll, links_t, comm_t, cmask, logits, value
+    return ll, links_t, comm_t, cmask, logits / temperature, value
 
 
 def rollout(
@@ -113,6 +115,7 @@ def rollout(
     learner_executes: bool = False,
     teacher=None,
     teacher_episodes: np.ndarray | None = None,
+    temperature: float = 1.0,
 ) -> tuple[Samples, RolloutStats]:
     """Run every scenario to its end (or ``max_steps``) with the network sampling actions and links.
 
@@ -124,6 +127,9 @@ def rollout(
     With ``teacher`` (same interface) and ``teacher_episodes`` (bool per scenario), the network still samples
     and executes its own actions, and the agent-steps of the marked episodes get the teacher's discrete
     action in ``Samples.bc_label`` (-1 elsewhere) for the auxiliary imitation loss of PPO.
+
+    ``temperature`` (TrainConfig.sample_temperature): actions and links are drawn from softmax(logits / T), and
+    ``Samples.logp`` is their log-probability there.
     """
     communicate = bool(getattr(net.config, "communicate", True))
     comm_goal = bool(getattr(net.config, "comm_goal", False))
@@ -143,7 +149,8 @@ def rollout(
         ego, ob, om, cand, cm = to_tensors(feat)
         with torch.no_grad():
             ll, links_t, comm_t, cmask, logits, value = _sampled_step(
-                net, engine, obs, feat, (ego, ob, om, cand, cm), generator, random_link_p, communicate, comm_goal)
+                net, engine, obs, feat, (ego, ob, om, cand, cm), generator, random_link_p, communicate, comm_goal,
+                temperature)
             if expert is not None:
                 label = expert_action(expert.velocities(obs), obs.heading, obs.v_pref)
                 act_t = torch.as_tensor(label)
@@ -201,7 +208,7 @@ def rollout(
         feat = build_features(obs)
         with torch.no_grad():
             *_, value = _sampled_step(net, engine, obs, feat, to_tensors(feat), generator, random_link_p,
-                                      communicate, comm_goal)
+                                      communicate, comm_goal, temperature)
         boot[cut] = value.numpy()
     T = len(V)
     V_, R_, P_, TERM_, IDX_ = (np.stack(x) for x in (V, R, P, TERM, IDX))

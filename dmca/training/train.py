@@ -81,15 +81,17 @@ def init_state(cfg: TrainConfig) -> dict[str, torch.Tensor]:
 
 
 @torch.no_grad()
-def anchor_log_probs(anchor: DMCANet, s: Samples, chunk: int = 8192) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The anchor's action log-probabilities (n, 11) and link log-probabilities (n, K_comm, 2) on the samples."""
+def anchor_log_probs(anchor: DMCANet, s: Samples, chunk: int = 8192,
+                     temperature: float = 1.0) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The anchor's action log-probabilities (n, 11) and link log-probabilities (n, K_comm, 2) on the samples,
+    at the sampling temperature (TrainConfig.sample_temperature)."""
     acts, links = [], []
     for start in range(0, len(s), chunk):
         b = s.index(torch.arange(start, min(start + chunk, len(s))))
         logits, _ = anchor(b.ego, b.obs, b.obs_mask, b.comm, b.links.float() * b.cand_mask.float())
-        acts.append(torch.log_softmax(logits, -1))
+        acts.append(torch.log_softmax(logits / temperature, -1))
         if anchor.config.communicate:
-            links.append(torch.log_softmax(anchor.link_logits(b.cand), -1))
+            links.append(torch.log_softmax(anchor.link_logits(b.cand) / temperature, -1))
     return torch.cat(acts), (torch.cat(links) if links else None)
 
 
@@ -110,7 +112,7 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
         stats.update(bc_loss=0.0, bc_agree=0.0)
     count, bc_n = 0, 0
     if anchor is not None:
-        ref_act, ref_link = anchor_log_probs(anchor, s)
+        ref_act, ref_link = anchor_log_probs(anchor, s, temperature=cfg.sample_temperature)
         stats["anchor_kl"] = 0.0
     kl_sum, kl_n, epochs_run, stopped = 0.0, 0, 0.0, False
     batches = max(math.ceil(n / cfg.minibatch), 1)
@@ -122,13 +124,13 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
             idx = perm[start : start + cfg.minibatch]
             b = s.index(idx)
             logits, value = net(b.ego, b.obs, b.obs_mask, b.comm, b.links.float() * b.cand_mask.float())
-            logp_all = torch.log_softmax(logits, -1)
+            logp_all = torch.log_softmax(logits / cfg.sample_temperature, -1)
             logp = logp_all.gather(-1, b.action[:, None]).squeeze(-1)
             ent = -(logp_all.exp() * logp_all).sum(-1).mean()
             link_ent = torch.zeros(())
             link_cost = torch.zeros(())
             if net.config.communicate:
-                ll = net.link_logits(b.cand)
+                ll = net.link_logits(b.cand) / cfg.sample_temperature
                 logp = logp + link_logp(ll, b.links, b.cand_mask)
                 lpl = torch.log_softmax(ll, -1)
                 link_ent = (-(lpl.exp() * lpl).sum(-1) * b.cand_mask.float()).sum(-1).mean()
@@ -390,7 +392,7 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
             teacher.reset(cfg.seed * 100_003 + it)  # per iteration, so a resumed run labels exactly the same
             marked = np.array([sc.name.split("-")[0] in cfg.aux_bc_scenarios for sc in scen])
         samples, st = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
-                              teacher=teacher, teacher_episodes=marked)
+                              teacher=teacher, teacher_episodes=marked, temperature=cfg.sample_temperature)
         tu = time.time()
         upd = ppo_update(net, opt, samples, cfg, gen, anchor)
         te = time.time()
