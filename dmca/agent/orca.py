@@ -508,6 +508,15 @@ class OrcaPolicy(Policy):
     def reset(self, seed: int) -> None:
         self._rng = np.random.default_rng(seed)
 
+    @property
+    def rng_state(self) -> dict:
+        """State of the perturbation generator, so a resumed run (the imitation warm start) draws on exactly."""
+        return self._rng.bit_generator.state
+
+    @rng_state.setter
+    def rng_state(self, state: dict) -> None:
+        self._rng.bit_generator.state = state
+
     def preferred_velocities(self, obs: Observation) -> np.ndarray:
         """(A, 2) preferred velocities, m/s, perturbed (draws from the policy's generator)."""
         pref = goal_velocity(obs.pos, obs.goal, obs.v_pref, self.dt)

@@ -226,7 +226,7 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log, state_
         net.load_state_dict(ws["model"])
         opt.load_state_dict(ws["optimizer"])
         gen.set_state(ws["generator"])
-        expert._rng.bit_generator.state = ws["expert_rng"]
+        expert.rng_state = ws["expert_rng"]
         chunks = [Samples(**c) for c in ws["chunks"]]
         first = ws["round"] + 1
         log(f"imitation resumed after round {ws['round']}")
@@ -271,7 +271,7 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log, state_
             log(f"imitation round {rnd} epoch {ep}: loss {tot / cnt:.4f} accuracy {acc / cnt:.3f}")
         if state_path is not None and rnd + 1 < rounds:
             ws = {"round": rnd, "model": net.state_dict(), "optimizer": opt.state_dict(), "generator": gen.get_state(),
-                  "expert_rng": expert._rng.bit_generator.state,
+                  "expert_rng": expert.rng_state,
                   "chunks": [{f: getattr(c, f) for f in Samples.__dataclass_fields__} for c in chunks]}
             torch.save(ws, state_path.with_suffix(".tmp"))
             state_path.with_suffix(".tmp").replace(state_path)
