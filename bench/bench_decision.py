@@ -81,7 +81,7 @@ def main() -> None:
 
     # Policy-graph inputs prepared once (all candidates linked) to time the graph alone.
     asked1 = feat1.cand_mask.copy()
-    comm, made = comm_states(obs1, feat1, lookup(feat1.cand_ids, asked1), asked1)
+    comm, made = comm_states(obs1, feat1, lookup(feat1.cand_ids, asked1), asked1, pol.spec.comm_goal)
     arrays = {"ego": feat1.ego, "obs": feat1.obs, "obs_mask": feat1.obs_mask, "comm": comm, "comm_mask": made}
     feed = {name: np.ascontiguousarray(arrays[name], dtype=t) for name, t in pol._policy_in}
     cand = np.ascontiguousarray(feat1.cand, dtype=np.float32)
