@@ -22,6 +22,8 @@ done
 $py - <<'PY'
 from pathlib import Path
 from dmca.evaluation.plots import plot_training_log
-logs = {p.name.split(".")[0]: p for p in sorted(Path("docs/results/training").glob("*.log.csv"))}
-plot_training_log(logs, "docs/results/training/curves.png")
+# The shipped models' own runs only: with every side run's log beside them the legend buries the plot.
+shipped = [p.stem for p in sorted(Path("models").glob("*.json")) if p.stem != "untrained"]
+logs = {name: Path(f"docs/results/training/{name}.log.csv") for name in shipped}
+plot_training_log({k: v for k, v in logs.items() if v.is_file()}, "docs/results/training/curves.png")
 PY
