@@ -250,15 +250,26 @@ def test_link_cost_lowers_link_probability_with_either_credit():
     assert p_link_after(0.01, False) < free - 0.02
 
 
-@pytest.mark.parametrize("curriculum", ["stage3", "stage6"])
+@pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12"])
 def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     from dmca.training.curriculum import CURRICULA, training_batch
 
-    batch = training_batch(7, 256, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+    batch = training_batch(7, 512, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
     names = {s.name.split("-")[0] for s in batch}
     assert {name for name, *_ in CURRICULA[curriculum]} <= names
     assert max(len(s.starts) for s in batch if s.name.startswith("swap")) == 30
     assert max(len(s.starts) for s in batch if s.name.startswith("circle")) == 30
+
+
+def test_stage12_curriculum_puts_a_third_of_the_episodes_on_small_circles():
+    from dmca.training.curriculum import training_batch
+
+    def small_circle_share(curriculum: str) -> float:
+        batch = training_batch(7, 512, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+        return sum(s.name.startswith("circle") and 4 <= len(s.starts) <= 8 for s in batch) / len(batch)
+
+    assert 0.22 < small_circle_share("stage12") < 0.4
+    assert small_circle_share("stage6") < 0.13
 
 
 def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():
