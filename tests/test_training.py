@@ -261,7 +261,7 @@ def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     assert max(len(s.starts) for s in batch if s.name.startswith("circle")) == 30
 
 
-def test_stage12_curriculum_puts_a_third_of_the_episodes_on_small_circles():
+def test_stage12_curriculum_weights_small_circles_up_from_stage6():
     from dmca.training.curriculum import training_batch
 
     def small_circle_share(curriculum: str) -> float:

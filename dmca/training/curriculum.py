@@ -80,7 +80,8 @@ PHASE8_NO_CIRCLES = [
 # Twelfth stage: stage 6's table with the small circles weighted up. Time to goal at N = 4 / 6 is the one pair of
 # target cells no stage since 2 has moved; circles of 4-8 agents hold ~1.5 % of a stage-6 batch's agent-steps
 # (9 % of its episodes, with phase 1's quarter), so the small roundabout barely reaches the gradient. Here they
-# hold ~7.5 % (29 % of the episodes); everything else keeps stage 6's weights.
+# hold ~7.5 % (29 % of the episodes); everything else keeps stage 6's weights. (Stage 12a: 92 iterations of it did
+# not move that time; RESULTS.md §7.)
 PHASE12 = [("circle", (4, 6, 8), (0.5,), 7.0)] + [t for t in PHASE6 if not (t[0] == "circle" and t[1] == (4, 6))]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
