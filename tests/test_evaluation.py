@@ -188,6 +188,29 @@ def test_collision_breakdown_attributes_head_on_and_obstacle_hits():
         assert 0 < r["median_to_goal_m"] < 10
 
 
+def _circle_paths(*args: str) -> subprocess.CompletedProcess:
+    script = Path(__file__).resolve().parents[1] / "scripts" / "circle_paths.py"
+    return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=300)
+
+
+def test_circle_paths_measures_the_head_on_stop_and_the_detour():
+    """Two straight-to-goal agents stop where their surfaces touch, 4.5 m along a 10 m line; ORCA gets both
+    home without touching, and at 1 m/s at most its makespan is at least ten steps per metre of path."""
+    straight = json.loads(_circle_paths("--policy", "straight", "--agents", "2", "--trials", "0-0", "--json").stdout)
+    orca = json.loads(_circle_paths("--policy", "orca", "--agents", "2", "--trials", "0-1", "--json").stdout)
+    assert straight["straight_m"] == 10.0 and not straight["all_arrived"] and straight["makespan"] == [None]
+    assert all(abs(p - 4.5) < 0.12 for p in straight["path_m"]) and straight["min_gap_m"] <= 0.0
+    assert orca["all_arrived"] and orca["min_gap_m"] > 0.0 and orca["path_m"][0] >= 10.0 - 0.2 - 0.1
+    assert min(orca["makespan"]) >= 10 * orca["path_m"][2] - 1
+
+
+@pytest.mark.parametrize("args", [["--trials", "5-1"], ["--agents", "x"], ["--policy", "nope"],
+                                  ["--radius", "-1"]])
+def test_circle_paths_refuses_bad_input_in_one_line(args):
+    bad = _circle_paths(*args)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "Traceback" not in bad.stderr
+
+
 @pytest.mark.parametrize("args", [["--trials", "5-1"], ["--scenario", "nope"], ["--agents", "x"],
                                   ["--policy", "nope"]])
 def test_collision_breakdown_refuses_bad_input_in_one_line(args):
