@@ -72,7 +72,8 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows:
             print(json.dumps(r))
         return 0
-    print("| policy | N | straight (m) | path min / median / max (m) | closest to centre (m) | min gap (m) | makespan |")
+    print("| policy | N | straight (m) | path min / median / max (m) | closest to centre (m) | min gap (m) "
+          "| makespan |")
     print("|---|---:|---:|---|---|---:|---|")
     for r in rows:
         ms = ", ".join("NR" if m is None else str(m) for m in r["makespan"])
