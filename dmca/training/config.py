@@ -106,7 +106,8 @@ class TrainConfig:
     """Phase-2 scenario table: 'mixed' (paper: all scenarios) or 'dense' (weighted to dense circles, swaps) or
     'stage3' (dense up to 30 agents, random crowds, SelComm and group swap back in) or 'stage6' (over half
     the weight on 20-30-agent swaps and circles) or 'no_circles' (swaps and crowds; circles only in phase 1's
-    small quarter) or 'stage12' (stage 6 with 29 % of the episodes on 4-8-agent circles)."""
+    small quarter) or 'stage12' (stage 6 with 29 % of the episodes on 4-8-agent circles) or 'stage15' /
+    'stage15b' (stage 6 with random crowds of 2-30 agents weighted up, 'b' more)."""
     train_scenario: str = ""
     """If set ('NAME', 'NAME:N' or 'NAME:N:KEY=V'), every training/imitation episode is this scenario."""
     # -- validation ------------------------------------------------------------------------------------

@@ -83,9 +83,24 @@ PHASE8_NO_CIRCLES = [
 # hold ~7.5 % (29 % of the episodes); everything else keeps stage 6's weights. (Stage 12a: 92 iterations of it did
 # not move that time; RESULTS.md §7.)
 PHASE12 = [("circle", (4, 6, 8), (0.5,), 7.0)] + [t for t in PHASE6 if not (t[0] == "circle" and t[1] == (4, 6))]
+# Fifteenth stage: the shipped policy drives into a crossing neighbour in 10-12 % of 2-agent random crowds (ORCA
+# and our ga3c: 0-5 %), the same collisions that cost it the dense random crowds and the 30-agent swap. Stage 6's
+# table with random crowds weighted up, small ones (2-6 agents) added, and SelComm's crowds doubled; 'stage15b'
+# weights them up further. (RESULTS.md §7, stage 15.)
+_NOT_CROWDS = [t for t in PHASE6 if t[0] not in ("random", "selcomm_random")]
+PHASE15 = _NOT_CROWDS + [
+    ("random", (2, 3, 4, 6), (None,), 1.5),
+    ("random", (8, 12, 16, 20, 24, 30), (None,), 2.0),
+    ("selcomm_random", (8, 16, 24), (None,), 0.5),
+]
+PHASE15B = _NOT_CROWDS + [
+    ("random", (2, 3, 4, 6), (None,), 3.0),
+    ("random", (8, 12, 16, 20, 24, 30), (None,), 3.0),
+    ("selcomm_random", (8, 16, 24), (None,), 0.75),
+]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
-             "stage12": PHASE12}
+             "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
