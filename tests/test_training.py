@@ -250,7 +250,7 @@ def test_link_cost_lowers_link_probability_with_either_credit():
     assert p_link_after(0.01, False) < free - 0.02
 
 
-@pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12"])
+@pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12", "stage15", "stage15b"])
 def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     from dmca.training.curriculum import CURRICULA, training_batch
 
@@ -270,6 +270,19 @@ def test_stage12_curriculum_weights_small_circles_up_from_stage6():
 
     assert 0.22 < small_circle_share("stage12") < 0.4
     assert small_circle_share("stage6") < 0.13
+
+
+def test_stage15_curricula_weight_random_crowds_up_from_stage6():
+    from dmca.training.curriculum import training_batch
+
+    def crowd_share(curriculum: str) -> tuple[float, float]:
+        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+        crowds = [s for s in batch if s.name.startswith(("random", "selcomm"))]
+        return len(crowds) / len(batch), sum(len(s.starts) <= 6 for s in crowds) / len(batch)
+
+    (base, base_small), (a, a_small), (b, b_small) = map(crowd_share, ("stage6", "stage15", "stage15b"))
+    assert base < a < b
+    assert base_small < a_small < b_small
 
 
 def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():
