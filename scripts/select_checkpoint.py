@@ -9,8 +9,9 @@ makespan (the evaluation's time to goal), and each checkpoint the number of the 
 ``target_cells``. Results are cached per file in the output JSON, so it can be re-run as new checkpoints
 appear.
 
-``--cells table4`` scores the small circles of the paper's Table 4 instead (r = 0.5, N = 2, 4, 6): a held-out
-replica of the links comparison in RESULTS.md (reported on trials 0-19), to compare the link rates of
+``--cells selection16`` adds the crossing scenario at N = 2, 4, 6, 8 (r = 0.3) to the selection cells (stage
+16's rule). ``--cells table4`` scores the small circles of the paper's Table 4 instead (r = 0.5, N = 2, 4,
+6): a held-out replica of the links comparison in RESULTS.md (reported on trials 0-19), to compare the link rates of
 ``dmca`` and ``dmca-lc`` candidates without looking at the reported trials.
 
 Usage: .venv/bin/python scripts/select_checkpoint.py --out runs/selection.json CKPT [CKPT ...]
@@ -38,7 +39,10 @@ STAGE3_START = 130
 """Stage 3 (configs/dmca-stage3.toml) starts from stage 2's iteration 130; its checkpoints plot after it."""
 CELLS = ([("circle", n, 0.5) for n in (4, 6, 10, 20, 30)] + [("swap", n, 0.5) for n in (4, 6, 10, 20, 30)]
          + [("circle", n, 0.2) for n in (20, 30)] + [("random", n, None) for n in (10, 20)])
-CELL_SETS = {"selection": CELLS, "table4": [("circle", n, 0.5) for n in (2, 4, 6)]}
+CROSSING_CELLS = [("crossing", n, 0.3) for n in (2, 4, 6, 8)]
+"""Stage 16 on: two streams crossing at a random angle (the collisions random crowds fail on)."""
+CELL_SETS = {"selection": CELLS, "table4": [("circle", n, 0.5) for n in (2, 4, 6)],
+             "selection16": CELLS + CROSSING_CELLS}
 TARGET_GRIDS = {"circle": "circle_r0.5", "swap": "swap"}
 """Selection cells at r = 0.5 -> the grid of the issue's target (reproduce.ISSUE3_TARGET) they stand for."""
 
@@ -72,7 +76,7 @@ def score(path: Path, trials: tuple[int, ...] = TRIALS, cell_set: str = "selecti
     links = float(np.mean([c["links_per_agent_step"] for c in cells.values()]))
     return {"iteration": meta.get("iteration"), "score": sc, "links_per_agent_step": links, "trials": list(trials),
             "cell_set": cell_set, "cells": cells,
-            "target_cells": target_cells_passed(cells) if cell_set == "selection" else None}
+            "target_cells": target_cells_passed(cells) if cell_set.startswith("selection") else None}
 
 
 def plot(done: dict, path: Path) -> None:

@@ -98,9 +98,15 @@ PHASE15B = _NOT_CROWDS + [
     ("random", (8, 12, 16, 20, 24, 30), (None,), 3.0),
     ("selcomm_random", (8, 16, 24), (None,), 0.75),
 ]
+# Sixteenth stage: a controlled two-robot crossing (scenario `crossing`, 100 trials) showed what the random crowds
+# hide: at crossing angles of 30-150 degrees 43 % of the shipped policy's agents collide (ORCA: none). Stage 6's
+# table plus such crossings of 2-8 agents at three radii; 'stage16b' doubles their weight.
+PHASE16 = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 2.0)]
+PHASE16B = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 4.0)]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
-             "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B}
+             "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B,
+             "stage16": PHASE16, "stage16b": PHASE16B}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [

@@ -16,6 +16,7 @@ random             10          U[.2,.5] 10 m square, start-goal >= 4 m
 selcomm_random     8           0.3     10 m arena with 8 random disk obstacles, start-goal 8-10 m
 group_swap         12          0.3     two groups of 6 swap past a slender wall (a line of disks)
 obstacle_swap      8           0.3     swap with disk obstacles on the centre line
+crossing           2           0.3     two single-file streams cross at a random angle in [30, 150] degrees
 =================  ==========  ======  ==================================================================
 """
 
@@ -29,6 +30,7 @@ from dmca.errors import UserError
 from dmca.sim_world.scenario import Scenario
 from dmca.sim_world.scenarios import (
     circle,
+    crossing,
     formation,
     group_swap,
     obstacle_swap,
@@ -39,7 +41,8 @@ from dmca.sim_world.scenarios import (
 from dmca.sim_world.scenarios._common import JITTER, ScenarioSpec, jitter_starts, layout_rng
 
 SCENARIOS: dict[str, ScenarioSpec] = {
-    m.SPEC.name: m.SPEC for m in (circle, swap, formation, random, selcomm_random, group_swap, obstacle_swap)
+    m.SPEC.name: m.SPEC
+    for m in (circle, swap, formation, random, selcomm_random, group_swap, obstacle_swap, crossing)
 }
 """Registry: scenario name -> :class:`ScenarioSpec`."""
 
