@@ -16,7 +16,7 @@ NAMES = sorted(SCENARIOS)
 # (scenario, n): the default size plus one other valid size each.
 SIZES = [(name, None) for name in NAMES] + [
     ("circle", 4), ("circle", 30), ("swap", 4), ("swap", 30), ("formation", 9), ("random", 25),
-    ("selcomm_random", 24), ("group_swap", 6), ("obstacle_swap", 12),
+    ("selcomm_random", 24), ("group_swap", 6), ("obstacle_swap", 12), ("crossing", 8),
 ]
 
 
@@ -107,6 +107,28 @@ def test_selcomm_constraints() -> None:
         assert s.n_obstacles == 8
 
 
+def test_crossing_streams_meet_at_the_origin_at_angles_within_bounds() -> None:
+    angles, sides = [], set()
+    for trial in range(40):
+        s = build("crossing", 6, trial=trial, jitter=0.0)
+        assert np.allclose(s.goals, -s.starts)  # every goal is its start mirrored through the origin
+        u = s.goals / np.hypot(*s.goals.T)[:, None]
+        assert np.allclose(u[:3], [1.0, 0.0])  # stream A along +x, single file 1.5 m apart
+        assert np.allclose(np.diff(np.hypot(*s.starts[:3].T)), 1.5)
+        assert np.allclose(u[3:], u[3])  # stream B: one direction
+        a = np.degrees(np.arctan2(u[3, 1], u[3, 0]))
+        angles.append(abs(a))
+        sides.add(np.sign(a))
+        assert abs(np.hypot(*s.starts[3]) - 5.0) <= 1.0 + 1e-9  # its lead is offset by at most 1 m
+    assert 30.0 <= min(angles) and max(angles) <= 150.0 and sides == {-1.0, 1.0}
+    fixed = build("crossing", 2, trial=3, jitter=0.0, angle_min=90.0, angle_max=90.0)
+    assert abs(fixed.goals[1] @ fixed.goals[0]) < 1e-9  # a right-angle crossing on request
+    with pytest.raises(UserError, match="angle"):
+        build("crossing", 2, angle_min=100.0, angle_max=50.0)
+    with pytest.raises(UserError, match="spacing"):
+        build("crossing", 4, radius=0.8)
+
+
 def test_group_swap_and_obstacle_swap() -> None:
     g = build("group_swap", jitter=0.0)
     assert g.n_agents == 12 and g.n_obstacles >= 5
@@ -120,7 +142,8 @@ def test_group_swap_and_obstacle_swap() -> None:
 
 
 @pytest.mark.parametrize("name,n", [("circle", 1), ("swap", 5), ("formation", 10), ("group_swap", 7),
-                                     ("obstacle_swap", 3), ("circle", 80), ("random", 400)])
+                                     ("obstacle_swap", 3), ("circle", 80), ("random", 400),
+                                     ("crossing", 3)])
 def test_invalid_sizes_are_user_errors(name: str, n: int) -> None:
     with pytest.raises(UserError) as e:
         build(name, n)

@@ -21,6 +21,7 @@ random              random             2, 4, 6, 8, 10, 20, 30      ``--random-tr
 selcomm_random      selcomm_random     8, 16, 24                   ``--trials`` (paper Table 5)
 group_swap          group_swap         12                          ``--trials`` (paper Fig. 10)
 obstacle_swap       obstacle_swap      8                           ``--trials`` (paper Fig. 6)
+crossing            crossing, r = 0.3  2, 4, 6, 8                  ``--random-trials`` (not in the paper)
 ==================  =================  ==========================  =======================================
 
 Policies: the learned models of ``--models`` (default ``dmca,dmca-lc,ga3c``; a model missing from
@@ -169,6 +170,8 @@ PLANS: tuple[GridPlan, ...] = (
     GridPlan("selcomm_random", "selcomm_random", (8, 16, 24), None, (4,), what="paper Table 5"),
     GridPlan("group_swap", "group_swap", (12,), None, (4,), what="paper Fig. 10"),
     GridPlan("obstacle_swap", "obstacle_swap", (8,), None, (4,), what="paper Fig. 6"),
+    GridPlan("crossing", "crossing", (2, 4, 6, 8), 0.3, (2,), random_trials=True,
+             what="not in the paper: two streams crossing at a random angle in [30, 150] degrees"),
 )
 PLAN_BY_NAME = {p.name: p for p in PLANS}
 DEFAULT_MODELS = ("dmca", "dmca-lc", "ga3c")
