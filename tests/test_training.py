@@ -250,7 +250,8 @@ def test_link_cost_lowers_link_probability_with_either_credit():
     assert p_link_after(0.01, False) < free - 0.02
 
 
-@pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12", "stage15", "stage15b"])
+@pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12", "stage15", "stage15b",
+                                        "stage16", "stage16b", "stage17"])
 def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     from dmca.training.curriculum import CURRICULA, training_batch
 
@@ -283,6 +284,19 @@ def test_stage15_curricula_weight_random_crowds_up_from_stage6():
     (base, base_small), (a, a_small), (b, b_small) = map(crowd_share, ("stage6", "stage15", "stage15b"))
     assert base < a < b
     assert base_small < a_small < b_small
+
+
+def test_stage16_and_17_curricula_weight_crossings_up_in_turn():
+    from dmca.training.curriculum import training_batch
+
+    def crossing_share(curriculum: str) -> float:
+        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+        return sum(s.name.startswith("crossing") for s in batch) / len(batch)
+
+    shares = [crossing_share(c) for c in ("stage6", "stage16", "stage16b", "stage17")]
+    assert shares[0] == 0.0
+    assert shares[1] < shares[2] < shares[3]
+    assert 0.25 < shares[3] < 0.45
 
 
 def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():

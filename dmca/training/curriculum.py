@@ -103,10 +103,13 @@ PHASE15B = _NOT_CROWDS + [
 # table plus such crossings of 2-8 agents at three radii; 'stage16b' doubles their weight.
 PHASE16 = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 2.0)]
 PHASE16B = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 4.0)]
+# Seventeenth stage: stage 16b's crossings (25 % of phase 2's episodes) halved the collisions of two crossing
+# robots in 42 minutes (37 % -> 18 %) without losing a target cell; 'stage17' doubles them again (40 %).
+PHASE17 = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 8.0)]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
              "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B,
-             "stage16": PHASE16, "stage16b": PHASE16B}
+             "stage16": PHASE16, "stage16b": PHASE16B, "stage17": PHASE17}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
