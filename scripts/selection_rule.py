@@ -52,19 +52,21 @@ def rank(entries: Entries, incumbent: dict) -> tuple[list[str], bool]:
     return order, bool(order) and key(entries[order[0]]) > key(incumbent)
 
 
-def link_profile(sel: dict, t4: dict) -> list[float]:
-    """Links per agent-step: the selection set's, then each Table-4 cell's in file order."""
-    return [float(sel["links_per_agent_step"])] + [float(c["links_per_agent_step"]) for c in t4["cells"].values()]
+def link_profile(sel: dict, t4: dict) -> dict[str, float]:
+    """Links per agent-step by name: ``selection`` (the selection set's), then each Table-4 cell's."""
+    prof = {"selection": float(sel["links_per_agent_step"])}
+    prof.update({name: float(c["links_per_agent_step"]) for name, c in t4["cells"].items()})
+    return prof
 
 
-def links_below(sel: Entries, t4: Entries, ref: list[float], above: bool = False) -> list[str]:
-    """Checkpoints (present in both files) whose every link figure is below ``ref`` (above with ``above``)."""
+def links_below(sel: Entries, t4: Entries, ref: dict[str, float], above: bool = False) -> list[str]:
+    """Checkpoints (present in both files) whose every link figure is below ``ref``'s (above with ``above``)."""
     ok = []
     for k in sorted(set(sel) & set(t4)):
         prof = link_profile(sel[k], t4[k])
-        if len(prof) != len(ref):
-            raise ValueError(f"{k}: {len(prof)} link figures against the reference's {len(ref)}")
-        if all((a > r) if above else (a < r) for a, r in zip(prof, ref)):
+        if set(prof) != set(ref):
+            raise ValueError(f"{k}: link figures for {sorted(prof)}, the reference has {sorted(ref)}")
+        if all((prof[c] > r) if above else (prof[c] < r) for c, r in ref.items()):
             ok.append(k)
     return ok
 
@@ -127,10 +129,10 @@ def _main(argv: list[str] | None) -> int:
         sel, t4 = load(*args.selection), load(*args.table4)
         ok = links_below(sel, t4, ref, args.above)
         for k in sorted(set(sel) & set(t4)):
-            prof = " ".join(f"{x:.4f}" for x in link_profile(sel[k], t4[k]))
+            prof = " ".join(f"{x:.4f}" for x in link_profile(sel[k], t4[k]).values())
             print(k, f"score {sel[k]['score']:.3f} cells {sel[k]['target_cells']} links {prof}",
                   "QUALIFIES" if k in ok else "")
-        print("reference", ckpt, "links", " ".join(f"{x:.4f}" for x in ref))
+        print("reference", ckpt, "links", " ".join(f"{x:.4f}" for x in ref.values()))
         print("candidate:", max(ok, key=lambda k: sel[k]["score"]) if ok else "none qualifies")
     return 0
 

@@ -67,3 +67,14 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args):
     r = _run(*args)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.stderr
+
+
+def test_links_below_refuses_a_candidate_scored_on_other_cells(tmp_path):
+    ref_sel = _write(tmp_path / "ref_sel.json", {"ref": _entry(0.8, 7, 1.40)})
+    ref_t4 = _write(tmp_path / "ref_t4.json", {"ref": _entry(0.8, 7, 0)})
+    other = _entry(0, 0, 0)
+    other["cells"] = {"circle:8:0.5": {"links_per_agent_step": 0.1}}
+    sel = _write(tmp_path / "sel.json", {"x": _entry(0.9, 7, 1.0)})
+    t4 = _write(tmp_path / "t4.json", {"x": other})
+    r = _run("links-below", "--selection", sel, "--table4", t4, "--ref", f"{ref_sel}:{ref_t4}:ref")
+    assert r.returncode == 2 and "circle:8:0.5" in r.stderr and "Traceback" not in r.stderr
