@@ -3,10 +3,12 @@ Wortsman et al. 2022; stochastic weight averaging, Izmailov et al. 2018).
 
 Why: PPO on this network swings from one checkpoint to the next (held-out selection score 0.35-0.77 between
 checkpoints 10 iterations apart), and averaging checkpoints that share a start and a learning rate lands in
-the middle of the basin they wander around. The result is an ordinary checkpoint: score it with
-scripts/select_checkpoint.py and export it with `dmca export`.
+the middle of the basin they wander around. With --weights it interpolates instead: fine-tunes of one parent
+by different recipes stay linearly connected (Wortsman et al. 2022), so a point between two of them can keep
+some of each one's gains. The result is an ordinary checkpoint: score it with scripts/select_checkpoint.py
+and export it with `dmca export`.
 
-Usage: .venv/bin/python scripts/average_checkpoints.py --out runs/soup.pt CKPT [CKPT ...]
+Usage: .venv/bin/python scripts/average_checkpoints.py --out runs/soup.pt [--weights W,W,...] CKPT [CKPT ...]
 """
 
 from __future__ import annotations
@@ -19,8 +21,14 @@ from pathlib import Path
 import torch
 
 
-def average(paths: list[Path]) -> dict:
-    """Uniform average of the ``model`` state dicts; the other fields come from the latest checkpoint."""
+def average(paths: list[Path], weights: list[float] | None = None) -> dict:
+    """Average of the ``model`` state dicts, uniform or with ``weights`` (one per checkpoint, >= 0, any sum:
+    they are normalised); the other fields come from the latest checkpoint."""
+    if weights is not None and (len(weights) != len(paths) or min(weights) < 0 or sum(weights) <= 0):
+        raise ValueError(f"--weights needs one non-negative number per checkpoint ({len(paths)}) with a "
+                         f"positive sum, got {weights}")
+    w = torch.tensor(weights if weights is not None else [1.0] * len(paths), dtype=torch.float64)
+    w = w / w.sum()
     cks = [torch.load(p, weights_only=False, map_location="cpu") for p in paths]
     nets = {json.dumps(c["net_config"], sort_keys=True) for c in cks}
     if len(nets) != 1:
@@ -30,10 +38,11 @@ def average(paths: list[Path]) -> dict:
     model = {}
     for k, v in cks[0]["model"].items():
         stack = torch.stack([c["model"][k].to(torch.float64) for c in cks])
-        model[k] = stack.mean(0).to(v.dtype) if v.is_floating_point() else v
+        weighted = (stack * w.view(-1, *([1] * (stack.dim() - 1)))).sum(0)
+        model[k] = weighted.to(v.dtype) if v.is_floating_point() else v
     out = {k: last[k] for k in ("iteration", "wall_s", "net_config", "train_config") if k in last}
     out.update(model=model, best=None, averaged=[str(p) for p in paths],
-               averaged_iterations=[c.get("iteration") for c in cks])
+               averaged_iterations=[c.get("iteration") for c in cks], averaged_weights=w.tolist())
     return out
 
 
@@ -41,13 +50,16 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("checkpoints", nargs="+", type=Path)
     ap.add_argument("--out", required=True, type=Path)
+    ap.add_argument("--weights", default=None,
+                    help="comma-separated, one weight per checkpoint (normalised to sum 1); default: uniform")
     a = ap.parse_args()
     missing = [str(p) for p in a.checkpoints if not p.is_file()]
     if missing:
         print(f"average_checkpoints: no such checkpoint: {', '.join(missing)}", file=sys.stderr)
         return 2
     try:
-        avg = average(a.checkpoints)
+        weights = None if a.weights is None else [float(x) for x in a.weights.split(",")]
+        avg = average(a.checkpoints, weights)
     except ValueError as exc:
         print(f"average_checkpoints: {exc}", file=sys.stderr)
         return 2

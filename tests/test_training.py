@@ -320,6 +320,13 @@ def test_average_checkpoints_is_the_mean_of_the_weights(tmp_path):
     assert avg["averaged_iterations"] == [1, 2]
     key = next(k for k in a if a[k].is_floating_point() and not torch.equal(a[k], b[k]))
     assert torch.allclose(avg["model"][key], (a[key] + b[key]) / 2, atol=1e-6)
+    subprocess.run([sys.executable, script, "--out", str(out), "--weights", "3,1", *map(str, snaps)],
+                   check=True, capture_output=True)
+    assert torch.allclose(torch.load(out, weights_only=False)["model"][key], 0.75 * a[key] + 0.25 * b[key],
+                          atol=1e-6)
+    bad = subprocess.run([sys.executable, script, "--out", str(out), "--weights", "1", *map(str, snaps)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--weights" in bad.stderr
     bad = subprocess.run([sys.executable, script, "--out", str(out), str(tmp_path / "nope.pt")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such checkpoint" in bad.stderr
