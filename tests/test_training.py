@@ -563,3 +563,30 @@ def test_sample_temperature_draws_and_scores_the_sharpened_policy():
         with torch.no_grad():  # the action's own probability under the network's untempered distribution
             mean_logp[t] = float(torch.log_softmax(logits, -1).gather(-1, s.action[:, None]).mean())
     assert mean_logp[0.4] > mean_logp[1.0] + 0.1, mean_logp
+
+
+def test_episode_weighting_shifts_the_update_towards_small_episodes():
+    """Rows carry their episode's agent count; with episode_weight_power > 0 the policy-gradient term of a
+    small episode's rows is weighted up, so the update moves its actions more than the unweighted one does,
+    while a batch of equal-sized episodes is updated exactly as without weighting."""
+    from dmca.training.train import ppo_update
+
+    def run(power: float, scenarios) -> tuple[float, float]:
+        cfg = TrainConfig(nav_layers=[32, 32], lr=3e-4, epochs=2, minibatch=10_000, episode_weight_power=power)
+        torch.manual_seed(0)
+        net = make_net(cfg)
+        s, _ = rollout(net, scenarios, 30, 0.99, 0.95, 0.0, torch.Generator().manual_seed(0))
+        with torch.no_grad():
+            before = torch.log_softmax(net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float())[0], -1)
+        ppo_update(net, torch.optim.Adam(net.parameters(), lr=cfg.lr), s, cfg, torch.Generator().manual_seed(1))
+        with torch.no_grad():
+            after = torch.log_softmax(net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float())[0], -1)
+        kl = (before.exp() * (before - after)).sum(-1)
+        small = s.episode_agents == s.episode_agents.min()
+        return float(kl[small].mean()), float(kl[~small].mean()) if (~small).any() else float("nan")
+
+    mixed = [build("swap", n=2, trial=0), build("circle", n=12, trial=0)]
+    (even_small, even_big), (weighted_small, weighted_big) = run(0.0, mixed), run(1.0, mixed)
+    assert weighted_small / weighted_big > 1.25 * (even_small / even_big)
+    same = [build("circle", n=6, trial=0), build("circle", n=6, trial=1)]
+    assert run(0.0, same)[0] == pytest.approx(run(1.0, same)[0], rel=1e-5)

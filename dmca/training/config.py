@@ -89,6 +89,10 @@ class TrainConfig:
     anchor_kl_coef: float = 0.0
     """Weight of KL(start || policy), actions and links, on each rollout's states, the start being
     init_checkpoint's weights (0: off): holds a fine-tune near the model it sets out to improve."""
+    episode_weight_power: float = 0.0
+    """p >= 0: each agent-step's policy-gradient term is weighted by (agents in its episode)^-p, the weights
+    normalised to mean 1 (0: every agent-step the same, so a 30-agent circle outweighs a 4-agent one ~20x;
+    1: every episode by its length alone). The critic's loss is not weighted."""
     # -- auxiliary imitation during PPO (DAgger on the learner's own states) -----------------------------
     aux_bc_coef: float = 0.0
     """Weight of the cross-entropy to a teacher's discrete action in the episodes of aux_bc_scenarios, added to
@@ -152,6 +156,9 @@ class TrainConfig:
             raise UserError(f"config {p}: aux_bc_teacher must be 'orca' or 'bvc', got {cfg.aux_bc_teacher!r}")
         if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
+        if not 0.0 <= cfg.episode_weight_power <= 2.0:
+            raise UserError(f"config {p}: episode_weight_power must be in [0, 2] (0: off), got "
+                            f"{cfg.episode_weight_power}")
         if not 0.0 < cfg.sample_temperature <= 1.0:
             raise UserError(f"config {p}: sample_temperature must be in (0, 1], got {cfg.sample_temperature}")
         if cfg.aux_bc_coef < 0:

@@ -38,12 +38,22 @@ class Samples:
     ret: torch.Tensor
     bc_label: torch.Tensor
     """The teacher's discrete action where the auxiliary imitation labels this agent-step, else -1."""
+    episode_agents: torch.Tensor | None = None
+    """Agents in this agent-step's episode (TrainConfig.episode_weight_power); None in data saved without it."""
 
     def __len__(self) -> int:
         return int(self.ego.shape[0])
 
     def index(self, idx: torch.Tensor) -> Samples:
-        return Samples(*[getattr(self, f)[idx] for f in self.__dataclass_fields__])
+        return Samples(*[None if (v := getattr(self, f)) is None else v[idx] for f in self.__dataclass_fields__])
+
+    @staticmethod
+    def concat(chunks: list[Samples]) -> Samples:
+        """One Samples of all rows; a field any chunk lacks (None) is None in the result."""
+        def cat(f: str) -> torch.Tensor | None:
+            vs = [getattr(c, f) for c in chunks]
+            return None if any(v is None for v in vs) else torch.cat(vs)
+        return Samples(*[cat(f) for f in Samples.__dataclass_fields__])
 
 
 @dataclass
@@ -138,7 +148,8 @@ def rollout(
     B, N = engine.B, engine.N
     A_total = B * N
     cols: dict[str, list] = {k: [] for k in ("ego", "obs", "obs_mask", "cand", "cand_mask", "comm", "links",
-                                              "action", "logp", "bc_label")}
+                                              "action", "logp", "bc_label", "episode_agents")}
+    crowd = torch.as_tensor(engine.agent_mask.sum(axis=1), dtype=torch.int64)
     V, R, P, TERM, IDX = [], [], [], [], []
     n_samples = 0
     total_links = 0
@@ -179,7 +190,7 @@ def rollout(
         r = step_reward(arrived, collided, gap, nl, lambda_comm)
         for k, v in (("ego", ego), ("obs", ob), ("obs_mask", om), ("cand", cand), ("cand_mask", cm),
                      ("comm", comm_t), ("links", links_t), ("action", act_t), ("logp", lp),
-                     ("bc_label", torch.as_tensor(bc_label))):
+                     ("bc_label", torch.as_tensor(bc_label)), ("episode_agents", crowd[rows // N])):
             cols[k].append(v)
         v_full = np.zeros(A_total, dtype=np.float32)
         r_full = np.zeros(A_total, dtype=np.float32)

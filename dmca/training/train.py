@@ -105,6 +105,11 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
         raw = raw + cfg.lambda_comm * (s.links & s.cand_mask).sum(-1).float()
     sigma = raw.std() + 1e-8
     adv = (raw - raw.mean()) / sigma
+    if cfg.episode_weight_power > 0 and s.episode_agents is not None:
+        # A positive weight per row scales its clipped surrogate by the same factor, so weighting the
+        # advantage is weighting the row's policy-gradient term.
+        w = s.episode_agents.to(adv.dtype) ** -cfg.episode_weight_power
+        adv = adv * (w / w.mean())
     n = len(s)
     stats = {"policy_loss": 0.0, "value_loss": 0.0, "entropy": 0.0}
     bc_on = cfg.aux_bc_coef > 0 and bool((s.bc_label >= 0).any())
@@ -241,7 +246,7 @@ def warm_start(net: DMCANet, cfg: TrainConfig, gen: torch.Generator, log, state_
             succ.append(st.success_rate)
             bar.update(min(i + 32, len(scen)), f"success {np.mean(succ):.2f}")
         log(f"imitation round {rnd}: {'learner' if rnd else 'orca'} drove, success {np.mean(succ):.3f}")
-        data = Samples(*[torch.cat([getattr(c, f) for c in chunks]) for f in Samples.__dataclass_fields__])
+        data = Samples.concat(chunks)
         n = len(data)
         # Going straight dominates ORCA's labels; the rare avoidance actions are the ones that matter, so
         # optionally classes are weighted by inverse square-root frequency (clipped). Off by default: the
