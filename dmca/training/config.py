@@ -90,7 +90,7 @@ class TrainConfig:
     """Weight of KL(start || policy), actions and links, on each rollout's states, the start being
     init_checkpoint's weights (0: off): holds a fine-tune near the model it sets out to improve."""
     episode_weight_power: float = 0.0
-    """p >= 0: each agent-step's policy-gradient term is weighted by (agents in its episode)^-p, the weights
+    """p in [0, 2]: each agent-step's policy-gradient term is weighted by (agents in its episode)^-p, the weights
     normalised to mean 1 (0: every agent-step the same, so a 30-agent circle outweighs a 4-agent one ~20x;
     1: every episode by its length alone). The critic's loss is not weighted."""
     # -- auxiliary imitation during PPO (DAgger on the learner's own states) -----------------------------
