@@ -37,9 +37,11 @@ def average(paths: list[Path], weights: list[float] | None = None) -> dict:
     last = max(cks, key=lambda c: (c.get("wall_s", 0.0), c.get("iteration", 0)))
     model = {}
     for k, v in cks[0]["model"].items():
-        stack = torch.stack([c["model"][k].to(torch.float64) for c in cks])
-        weighted = (stack * w.view(-1, *([1] * (stack.dim() - 1)))).sum(0)
-        model[k] = weighted.to(v.dtype) if v.is_floating_point() else v
+        if v.is_floating_point():
+            stack = torch.stack([c["model"][k].to(torch.float64) for c in cks])
+            model[k] = torch.tensordot(w, stack, dims=1).to(v.dtype)
+        else:
+            model[k] = v
     out = {k: last[k] for k in ("iteration", "wall_s", "net_config", "train_config") if k in last}
     out.update(model=model, best=None, averaged=[str(p) for p in paths],
                averaged_iterations=[c.get("iteration") for c in cks], averaged_weights=w.tolist())
