@@ -164,6 +164,44 @@ def test_widening_for_comm_goal_keeps_the_policy_and_exports_with_parity(tmp_pat
         export_onnx(wide, tmp_path, "g2", {}, feature_spec=FeatureSpec())
 
 
+@pytest.mark.parametrize(
+    "config",
+    [
+        {"k_comm": 8},  # more slots than the packing table covers: the sorted path
+        {"k_comm": 1},
+        {"encoder": "lstm", "k_comm": 4},  # both LSTMs (the encoder's 10 steps, the comm slots' 4)
+        {"communicate": False},
+    ],
+    ids=["attention-k8", "attention-k1", "lstm-comm", "attention-silent"],
+)
+def test_policy_graph_rewrite_matches_the_network(tmp_path, config):
+    """The policy graph folds normalisations and the attention's value path into other weights and packs the
+    masked LSTMs by table or by sort; every variant must still compute the training network's function."""
+    torch.manual_seed(11)
+    net = DMCANet(NetConfig(**SMALL, **config)).eval()
+    with torch.no_grad():  # offsets are mostly zero in the real buffers; make every fold do some work
+        net.obs_offset.uniform_(-0.5, 0.5)
+        net.comm_offset.uniform_(-0.5, 0.5)
+        net.ego_offset.uniform_(-0.5, 0.5)
+    res = export_onnx(net, tmp_path, "v", {})
+    for batch in (1, 13):
+        for mask in ("empty", "full", "random"):
+            d = _parity(net, res.links, res.policy, batch, mask, seed=batch)
+            assert max(d.values()) < TOL, (config, mask, d)
+
+
+def test_policy_graph_reads_fewer_weights_than_the_network(exported):
+    """Folding the value and output projections into the first navigation layer must shrink what a decision
+    reads at batch 1 (paper widths: 1.35 M network parameters)."""
+    import onnx
+
+    net, res = exported
+    model = onnx.load(str(res.policy))
+    in_graph = sum(int(np.prod(t.dims)) for t in model.graph.initializer)
+    in_net = sum(p.numel() for p in net.parameters())
+    assert in_graph < 0.9 * in_net, (in_graph, in_net)
+
+
 def test_card_extra_cannot_clobber(tmp_path):
     torch.manual_seed(0)
     net = DMCANet(NetConfig(nav_layers=(16,), kq_dim=20, v_dim=20, att_out=8, lstm_hidden=8))

@@ -17,6 +17,7 @@ import hashlib
 import io
 import json
 import logging
+import math
 import re
 import time
 import warnings
@@ -28,6 +29,7 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from dmca.agent.features import EGO_DIM, FEATURE_SPEC_VERSION, OBS_DIM, FeatureSpec, comm_dim
@@ -70,6 +72,33 @@ class _LinksGraph(nn.Module):
         return self.net.p_link(cand)
 
 
+def _fold_input_affine(
+    weight: torch.Tensor, bias: torch.Tensor, offset: torch.Tensor, scale: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``W (x - offset) / scale + b`` as ``W' x + b'`` (float64): the graph then takes raw features directly."""
+    w, b = weight.double(), bias.double()
+    off, sc = offset.double(), scale.double()
+    return w / sc, b - (w * (off / sc)).sum(1)
+
+
+_TABLE_STEPS = 6
+"""Up to this many LSTM steps the packing order comes from a table with a row per mask (2^T rows)."""
+
+
+def _lstm_tables(steps: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per mask code ``sum_t present_t 2^t``: the step order (present steps first, last slot first) and a
+    one-hot row picking the output of the last present step (all zeros when none is present)."""
+    order = torch.zeros(2**steps, steps, dtype=torch.int64)
+    pick = torch.zeros(2**steps, steps)
+    for code in range(2**steps):
+        present = [t for t in range(steps - 1, -1, -1) if code >> t & 1]
+        absent = [t for t in range(steps - 1, -1, -1) if not code >> t & 1]
+        order[code] = torch.tensor(present + absent)
+        if present:
+            pick[code, len(present) - 1] = 1.0
+    return order, pick
+
+
 class _PackedLSTM(nn.Module):
     """An unrolled masked ``LSTMCell`` (:func:`dmca.training.model._unrolled_lstm`) recast for inference.
 
@@ -77,42 +106,110 @@ class _PackedLSTM(nn.Module):
     steps are moved to the front (stable) and one ``nn.LSTM`` runs over all of them, which exports as a
     single ONNX ``LSTM`` node instead of ~20 small nodes per step (the GA3C-style policy graph, 10 steps:
     175 -> 104 us at batch 1, BENCHMARKS.md); the hidden state after the last present step is picked out.
-    The export's parity check compares this against the training network itself.
+    The input normalisation is folded into the input weights, and the steps are taken last slot first, as
+    :class:`DMCANet` does (nearest last), without flipping the inputs. The export's parity check compares
+    this against the training network itself.
     """
 
-    def __init__(self, cell: nn.LSTMCell):
+    def __init__(self, cell: nn.LSTMCell, steps: int, offset: torch.Tensor, scale: torch.Tensor):
         super().__init__()
         self.hidden = cell.hidden_size
         self.lstm = nn.LSTM(cell.input_size, cell.hidden_size)
+        w_ih, b_ih = _fold_input_affine(cell.weight_ih, cell.bias_ih, offset, scale)
         with torch.no_grad():  # LSTMCell and LSTM share the gate layout (i, f, g, o)
-            self.lstm.weight_ih_l0.copy_(cell.weight_ih)
+            self.lstm.weight_ih_l0.copy_(w_ih)
             self.lstm.weight_hh_l0.copy_(cell.weight_hh)
-            self.lstm.bias_ih_l0.copy_(cell.bias_ih)
+            self.lstm.bias_ih_l0.copy_(b_ih)
             self.lstm.bias_hh_l0.copy_(cell.bias_hh)
+        self.steps = steps
+        if steps <= _TABLE_STEPS:
+            order, pick = _lstm_tables(steps)
+            self.register_buffer("order_table", order)
+            self.register_buffer("pick_table", pick)
 
     def forward(self, x: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
-        """(B, T, D) steps in LSTM order, (B, T) bool -> (B, hidden) h after the last present step (0 if none)."""
-        T = x.shape[1]
-        key = torch.arange(T, device=x.device)[None, :] + T * (~present).to(torch.int64)
-        order = torch.argsort(key, dim=1)  # present steps first, each group in its original order
+        """(B, T, D) raw steps in slot order, (B, T) bool -> (B, hidden) h after running the present steps
+        from the last slot to the first (0 if none is present)."""
+        B, T = present.shape
+        if T != self.steps:
+            raise ValueError(f"expected {self.steps} LSTM steps, got {T}")
+        if T <= _TABLE_STEPS:  # one row of a precomputed table per mask: far fewer graph nodes than a sort
+            code = (present.to(torch.int64) * (2 ** torch.arange(T, device=x.device))[None, :]).sum(1)
+            order, pick = self.order_table[code], self.pick_table[code]  # (B, T), (B, T)
+        else:
+            key = torch.arange(T - 1, -1, -1, device=x.device)[None, :] + T * (~present).to(torch.int64)
+            order = torch.argsort(key, dim=1)  # present steps first, last slot first; then the absent ones
+            n = present.to(torch.int64).sum(1)
+            pick = F.one_hot((n - 1).clamp(min=0), T).to(x.dtype) * (n > 0).to(x.dtype)[:, None]
         xs = torch.gather(x, 1, order[..., None].expand(-1, -1, x.shape[2]))
         y, _ = self.lstm(xs.transpose(0, 1))  # (T, B, hidden)
-        n = present.to(torch.int64).sum(1)
-        last = (n - 1).clamp(min=0)
-        h = torch.gather(y.transpose(0, 1), 1, last[:, None, None].expand(-1, 1, self.hidden)).squeeze(1)
-        return h * (n > 0).to(h.dtype)[:, None]
+        return (pick.transpose(0, 1)[..., None] * y).sum(0)  # h after the last present step, 0 if none
 
 
 class _PolicyGraph(nn.Module):
-    """``DMCANet.forward`` for inference: masks are 0/1 (a link was made and answered, or not), so each
-    masked LSTM runs as :class:`_PackedLSTM`; everything else is the network's own code."""
+    """``DMCANet.forward`` for inference, rewritten so the graph reads fewer weights and runs fewer nodes.
+
+    The function is the same (the export's parity check compares it with the training network); three
+    identities of the network make it cheaper at batch 1, where the time goes into reading the weights:
+
+    * every fixed input normalisation is folded into the first weights that see it;
+    * attention: the softmax weights of each head sum to one, so the head's output is its value projection
+      of the attention-weighted mean of the raw rows, ``sum_l a_lh W_v (x_l) = W_v (sum_l a_lh x_l)`` (affine
+      ``W_v``). The value projection, the output projection and the navigation MLP's first layer are all
+      linear in that mean, so they fold into one matrix from the 20 heads' 7-value means (140 values) to the
+      1024 units: 1024 x 140 weights in place of 260 x 7 + 256 x 260 + 1024 x 256 (1.35 M parameters in
+      the network, 1.16 M in the graph). Keys still need their projection (the softmax is not linear);
+      the per-head sums of ``q * k`` are one matrix product with a 0/1 head-membership matrix;
+    * the masked LSTMs run as :class:`_PackedLSTM`, and the policy and value heads are one ``Gemm``.
+
+    The GA3C-style LSTM encoder keeps its LSTM; only the normalisations and heads fold there.
+    """
 
     def __init__(self, net: DMCANet):
         super().__init__()
-        self.net = net
         cfg = net.config
-        self.obs_lstm = _PackedLSTM(net.obs_lstm) if cfg.encoder == "lstm" else None
-        self.comm_lstm = _PackedLSTM(net.comm_lstm) if cfg.communicate else None
+        self.attention = cfg.encoder == "attention"
+        n_ego, n_out = EGO_DIM, net.policy_head.out_features
+        e_o_dim = cfg.att_out if cfg.encoder == "attention" else cfg.lstm_hidden
+        w1 = net.nav[0].weight.double()  # columns: [ego, e_o, e_c]
+        w1_o, w1_c = w1[:, n_ego : n_ego + e_o_dim], w1[:, n_ego + e_o_dim :]
+        w_ego, b = _fold_input_affine(net.nav[0].weight[:, :n_ego], net.nav[0].bias, net.ego_offset, net.ego_scale)
+        if self.attention:
+            H, dk, dv = cfg.heads, net.dk, net.dv
+            self.heads = H
+            w_q, b_q = _fold_input_affine(net.w_q.weight, net.w_q.bias, net.obs_offset, net.obs_scale)
+            w_k, b_k = _fold_input_affine(net.w_k.weight, net.w_k.bias, net.obs_offset, net.obs_scale)
+            w_v, b_v = _fold_input_affine(net.w_v.weight, net.w_v.bias, net.obs_offset, net.obs_scale)
+            self.query = nn.Linear(OBS_DIM, H * dk)
+            self.key = nn.Linear(OBS_DIM, H * dk)
+            inv = 1.0 / math.sqrt(dk)  # the score scale rides on the query
+            member = torch.zeros(H * dk, H)
+            for h in range(H):
+                member[h * dk : (h + 1) * dk, h] = 1.0
+            self.register_buffer("head_member", member)
+            w_ov = w1_o @ net.w_o.weight.double()  # (1024, H * dv): output projection into the first layer
+            w_mean = torch.cat([w_ov[:, h * dv : (h + 1) * dv] @ w_v[h * dv : (h + 1) * dv] for h in range(H)], 1)
+            b = b + w1_o @ net.w_o.bias.double() + w_ov @ b_v
+            with torch.no_grad():
+                self.query.weight.copy_(w_q * inv)
+                self.query.bias.copy_(b_q * inv)
+                self.key.weight.copy_(w_k)
+                self.key.bias.copy_(b_k)
+            w_first = torch.cat([w_ego, w_mean, w1_c], 1)
+        else:
+            self.obs_lstm = _PackedLSTM(net.obs_lstm, cfg.k_obs, net.obs_offset, net.obs_scale)
+            w_first = torch.cat([w_ego, w1_o, w1_c], 1)
+        self.comm_lstm = (
+            _PackedLSTM(net.comm_lstm, cfg.k_comm, net.comm_offset, net.comm_scale) if cfg.communicate else None
+        )
+        self.first = nn.Linear(w_first.shape[1], w_first.shape[0])
+        self.rest = nn.Sequential(*list(net.nav.children())[2:])  # the layers after the first and its relu
+        self.head = nn.Linear(net.policy_head.in_features, n_out + 1)
+        with torch.no_grad():
+            self.first.weight.copy_(w_first)
+            self.first.bias.copy_(b)
+            self.head.weight.copy_(torch.cat([net.policy_head.weight, net.value_head.weight]))
+            self.head.bias.copy_(torch.cat([net.policy_head.bias, net.value_head.bias]))
 
     def forward(
         self,
@@ -122,17 +219,19 @@ class _PolicyGraph(nn.Module):
         comm: torch.Tensor,
         comm_mask: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        net = self.net
-        if self.obs_lstm is None:
-            e_o = net.encode_obs(obs, obs_mask)
+        B = obs.shape[0]
+        if self.attention:
+            scores = (self.query(obs[:, :1]) * self.key(obs)) @ self.head_member  # (B, L, H), ego query only
+            scores = torch.where(obs_mask[:, :, None], scores, -1e9)
+            att = torch.softmax(scores, dim=1)  # over the sequence
+            e_o = (att.transpose(1, 2) @ obs).reshape(B, self.heads * OBS_DIM)  # per-head means of the raw rows
         else:  # neighbours farthest first, nearest last, as in DMCANet.encode_obs
-            x = (obs[:, 1:] - net.obs_offset) / net.obs_scale
-            e_o = self.obs_lstm(x.flip(1), obs_mask[:, 1:].flip(1))
-        e_c = None
+            e_o = self.obs_lstm(obs[:, 1:], obs_mask[:, 1:])
+        parts = [ego, e_o]
         if self.comm_lstm is not None:  # slots nearest first in, nearest last into the LSTM, as in aggregate
-            x = (comm - net.comm_offset) / net.comm_scale
-            e_c = self.comm_lstm(x.flip(1), comm_mask.flip(1) > 0.5)
-        return net.heads(ego, e_o, e_c)
+            parts.append(self.comm_lstm(comm, comm_mask > 0.5))
+        out = self.head(self.rest(torch.relu(self.first(torch.cat(parts, dim=-1)))))
+        return out[:, :-1], out[:, -1]
 
 
 def random_inputs(
