@@ -11,7 +11,11 @@ agent sees its 10 nearest neighbours and has 3 candidates. Measured:
   ``decide`` on prepared features);
 * ``batch_30``: all 30 agents in one call (one ORT run per graph), total and per agent.
 
-    .venv/bin/python bench/bench_decision.py [--model untrained] [--calls 3000]
+    .venv/bin/python bench/bench_decision.py [--model untrained] [--calls 3000] [--against OTHER]
+
+``--against OTHER`` adds ``interleaved``: the whole decision of ``--model`` and of ``OTHER`` (a name or a card
+path, e.g. an older export of the same weights) timed call by call in turn, so both see the same machine
+state; on a shared host the ratio of the two is worth more than either figure alone.
 
 Prints one JSON object.
 """
@@ -59,6 +63,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="untrained", help="model name in models/ or a card path")
     ap.add_argument("--calls", type=int, default=3000, help="timed calls per measurement (>= 2000)")
+    ap.add_argument("--against", default=None, help="a second model timed call by call against --model")
     args = ap.parse_args()
 
     n = 30
@@ -115,6 +120,23 @@ def main() -> None:
         "agents": n,
         "links_selected": int(pol.select_links(feat_all).sum()),
     }
+    if args.against:
+        other = OnnxDmcaPolicy(args.against, link_rule="learned", verify_sha256=False)
+        fns = (lambda: pol.act(obs1, lookup), lambda: other.act(obs1, lookup))
+        times: tuple[list[int], list[int]] = ([], [])
+        for fn in fns:
+            for _ in range(50):
+                fn()
+        for _ in range(args.calls):
+            for fn, out in zip(fns, times):
+                t0 = time.perf_counter_ns()
+                fn()
+                out.append(time.perf_counter_ns() - t0)
+        a, b = _stats(times[0]), _stats(times[1])
+        res["interleaved"] = {
+            "model": a, "against": {"name": str(args.against), **b},
+            "p50_ratio_model_over_against": round(a["p50_us"] / b["p50_us"], 3),
+        }
     print(json.dumps(res, indent=2))
 
 

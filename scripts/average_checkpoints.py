@@ -61,6 +61,11 @@ def main() -> int:
         return 2
     try:
         weights = None if a.weights is None else [float(x) for x in a.weights.split(",")]
+    except ValueError:
+        print(f"average_checkpoints: --weights must be comma-separated numbers, one per checkpoint "
+              f"(e.g. 0.5,0.5), got {a.weights!r}", file=sys.stderr)
+        return 2
+    try:
         avg = average(a.checkpoints, weights)
     except ValueError as exc:
         print(f"average_checkpoints: {exc}", file=sys.stderr)

@@ -203,6 +203,7 @@ def test_shipped_configs_load(path):
     ('curriculum = "hardest"\n', "curriculum must be one of mixed, dense"),
     ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be 'orca' or 'bvc'"),
     ("anchor_kl_coef = 0.1\n", "needs init_checkpoint"),
+    ("anchor_min_agents = -1\n", "anchor_min_agents must be >= 0"),
     ("comm_goal = true\ncommunicate = false\n", "comm_goal needs communicate"),
     ("sample_temperature = 0.0\n", "sample_temperature must be in"),
     ("sample_temperature = 1.5\n", "sample_temperature must be in"),
@@ -327,6 +328,9 @@ def test_average_checkpoints_is_the_mean_of_the_weights(tmp_path):
     bad = subprocess.run([sys.executable, script, "--out", str(out), "--weights", "1", *map(str, snaps)],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--weights" in bad.stderr
+    bad = subprocess.run([sys.executable, script, "--out", str(out), "--weights", "3,x", *map(str, snaps)],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "comma-separated numbers" in bad.stderr
     bad = subprocess.run([sys.executable, script, "--out", str(out), str(tmp_path / "nope.pt")],
                          capture_output=True, text=True)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "no such checkpoint" in bad.stderr
@@ -473,9 +477,9 @@ def test_anchor_kl_holds_the_update_near_the_start():
 
     from dmca.training.train import anchor_log_probs, ppo_update
 
-    def drift(coef: float) -> tuple[float, float]:
+    def drift(coef: float, min_agents: int = 0) -> tuple[float, float]:
         cfg = TrainConfig(nav_layers=[32, 32], lr=3e-3, epochs=6, minibatch=64, anchor_kl_coef=coef,
-                          entropy_coef=0.0, link_entropy_coef=0.0)
+                          entropy_coef=0.0, link_entropy_coef=0.0, anchor_min_agents=min_agents)
         torch.manual_seed(0)
         net = make_net(cfg)
         anchor = copy.deepcopy(net).requires_grad_(False)
@@ -493,6 +497,9 @@ def test_anchor_kl_holds_the_update_near_the_start():
     held_a, held_l = drift(20.0)
     assert held_a < 0.5 * free_a, (held_a, free_a)
     assert held_l < free_l, (held_l, free_l)
+    # anchor_min_agents: a 6-agent episode is held from 6 agents up and free from 7 (as without the anchor)
+    assert drift(20.0, min_agents=6) == (held_a, held_l)
+    assert drift(20.0, min_agents=7) == (free_a, free_l)
 
 
 def test_comm_goal_fine_tune_starts_from_the_same_policy(tmp_path):

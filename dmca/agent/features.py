@@ -86,36 +86,36 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     ego = np.empty((A, EGO_DIM))
     ego[:, 0], ego[:, 1], ego[:, 2], ego[:, 3] = dist, obs.v_pref, wrap_angle(obs.heading - theta), obs.radius
 
+    # Every slot's features are computed in the sensing order and the rows are sorted once at the end: the
+    # arithmetic is per slot, so this equals sorting first (bit for bit), and a decision at one agent is
+    # bound by the number of numpy calls, not by their size.
+    K = obs.k
     rel = obs.nb_pos - obs.pos[:, None, :]
     centre = np.hypot(rel[..., 0], rel[..., 1])
     edge = centre - obs.nb_radius
     seen = obs.nb_mask & (edge <= spec.sense_radius)
-    key = np.where(seen, edge, np.inf)
-    # Every sensed slot, nearest first (stable: ties keep the sensing order).
-    order = np.argsort(key, axis=1, kind="stable")
-    # Row-wise gathers by plain fancy indexing: np.take_along_axis costs ~10 us of Python per call, and one
-    # decision makes ten of them.
+    r_j, r_i = obs.nb_radius, obs.radius[:, None]
+    cs, ss = c[:, None, None], s[:, None, None]
+    pv = np.empty((A, K, 4))  # [p_rel, v_rel], world frame
+    pv[..., :2], pv[..., 2:] = rel, obs.nb_vel
+    slot = np.empty((A, K, OBS_DIM))
+    slot[..., 0:4:2] = cs * pv[..., 0::2] + ss * pv[..., 1::2]  # p_rel and v_rel rotated into the ego frame
+    slot[..., 1:4:2] = -ss * pv[..., 0::2] + cs * pv[..., 1::2]
+    slot[..., 4] = r_j
+    slot[..., 5] = centre - r_i - r_j  # gap between the edges
+    slot[..., 6] = r_i + r_j
+    slot[~seen] = 0.0
+    # Candidates: the nearest k_comm agents among all sensed neighbours (not only the k_obs kept ones), within
+    # neighbor_radius (centre distance); obstacles never (DESIGN §3).
+    cand_slot = seen & obs.nb_is_agent & (centre <= spec.neighbor_radius)
+
+    # Every sensed slot, nearest first (stable: ties keep the sensing order). Row-wise gathers by plain fancy
+    # indexing: np.take_along_axis costs ~10 us of Python per call.
+    order = np.argsort(np.where(seen, edge, np.inf), axis=1, kind="stable")
     rows = np.arange(A)[:, None]
-    g = lambda a: a[rows, order]  # noqa: E731
-    seen_s = g(seen)
-    # Filled column by column into preallocated arrays: each np.stack / np.concatenate costs ~5 us of
-    # Python at one agent, more than the arithmetic (same operations, bit-identical results).
-    cs, ss = c[:, None], s[:, None]
-    rel_s, vel_s = g(rel), g(obs.nb_vel)
-    r_j = g(obs.nb_radius)
-    r_i = obs.radius[:, None]
-    centre_s = g(centre)
-    all_feat = np.empty(rel_s.shape[:2] + (OBS_DIM,))
-    all_feat[..., 0] = cs * rel_s[..., 0] + ss * rel_s[..., 1]  # p_rel, rotated into the ego frame
-    all_feat[..., 1] = -ss * rel_s[..., 0] + cs * rel_s[..., 1]
-    all_feat[..., 2] = cs * vel_s[..., 0] + ss * vel_s[..., 1]  # v_rel, ego frame
-    all_feat[..., 3] = -ss * vel_s[..., 0] + cs * vel_s[..., 1]
-    all_feat[..., 4] = r_j
-    all_feat[..., 5] = centre_s - r_i - r_j  # gap between the edges
-    all_feat[..., 6] = r_i + r_j
-    all_feat = np.where(seen_s[..., None], all_feat, 0.0)
+    all_feat, seen_s, is_cand = slot[rows, order], seen[rows, order], cand_slot[rows, order]
     # The attention sequence: the ego row, then the k_obs nearest (zero-padded when fewer slots exist).
-    kept = min(obs.k, spec.k_obs)
+    kept = min(K, spec.k_obs)
     seq = np.zeros((A, 1 + spec.k_obs, OBS_DIM))
     seq[:, 0, 2] = c * obs.vel[:, 0] + s * obs.vel[:, 1]  # own velocity, ego frame
     seq[:, 0, 3] = -s * obs.vel[:, 0] + c * obs.vel[:, 1]
@@ -126,20 +126,17 @@ def build_features(obs: Observation, spec: FeatureSpec = FeatureSpec()) -> Featu
     seq_mask[:, 0] = True
     seq_mask[:, 1 : 1 + kept] = seen_s[:, :kept]
 
-    # Candidates: the nearest k_comm agents among all sensed neighbours (not only the k_obs kept ones), within
-    # neighbor_radius (centre distance); obstacles never (DESIGN §3).
-    is_cand = seen_s & g(obs.nb_is_agent) & (centre_s <= spec.neighbor_radius)
-    # Stable partition: candidate slots first, in their (nearest-first) order.
+    # Stable partition: candidate slots first, in their (nearest-first) order; padded when fewer slots exist.
     corder = np.argsort(~is_cand, axis=1, kind="stable")[:, : spec.k_comm]
-    cand_mask = is_cand[rows, corder]
-    cand = np.where(cand_mask[..., None], all_feat[rows, corder], 0.0)
-    ids = g(obs.nb_id)[rows, corder]
-    cand_ids = np.where(cand_mask, ids, -1).astype(np.int64)
-    if cand.shape[1] < spec.k_comm:  # fewer sensed slots than candidate slots
-        pad = spec.k_comm - cand.shape[1]
-        cand = np.concatenate([cand, np.zeros((A, pad, OBS_DIM))], axis=1)
-        cand_mask = np.concatenate([cand_mask, np.zeros((A, pad), dtype=bool)], axis=1)
-        cand_ids = np.concatenate([cand_ids, -np.ones((A, pad), dtype=np.int64)], axis=1)
+    taken = corder.shape[1]
+    cand_mask = np.zeros((A, spec.k_comm), dtype=bool)
+    cand_mask[:, :taken] = is_cand[rows, corder]
+    cand = np.zeros((A, spec.k_comm, OBS_DIM))
+    cand[:, :taken] = all_feat[rows, corder]
+    cand[~cand_mask] = 0.0
+    cand_ids = np.full((A, spec.k_comm), -1, dtype=np.int64)
+    cand_ids[:, :taken] = obs.nb_id[rows, order[rows, corder]]
+    cand_ids[~cand_mask] = -1
     return Features(ego, seq, seq_mask, cand, cand_mask, cand_ids, theta)
 
 

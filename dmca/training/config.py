@@ -89,6 +89,9 @@ class TrainConfig:
     anchor_kl_coef: float = 0.0
     """Weight of KL(start || policy), actions and links, on each rollout's states, the start being
     init_checkpoint's weights (0: off): holds a fine-tune near the model it sets out to improve."""
+    anchor_min_agents: int = 0
+    """The anchor acts only on agent-steps of episodes with at least this many agents, >= 0 (0: on all): frees
+    the small scenes to move while the dense ones are held."""
     episode_weight_power: float = 0.0
     """p in [0, 2]: each agent-step's policy-gradient term is weighted by (agents in its episode)^-p, the weights
     normalised to mean 1 (0: every agent-step the same, so a 30-agent circle outweighs a 4-agent one ~20x;
@@ -156,6 +159,9 @@ class TrainConfig:
             raise UserError(f"config {p}: aux_bc_teacher must be 'orca' or 'bvc', got {cfg.aux_bc_teacher!r}")
         if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
+        if cfg.anchor_min_agents < 0:
+            raise UserError(f"config {p}: anchor_min_agents must be >= 0 (0: the anchor acts on every episode), "
+                            f"got {cfg.anchor_min_agents}")
         if not 0.0 <= cfg.episode_weight_power <= 2.0:
             raise UserError(f"config {p}: episode_weight_power must be in [0, 2] (0: off), got "
                             f"{cfg.episode_weight_power}")

@@ -119,6 +119,11 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
     if anchor is not None:
         ref_act, ref_link = anchor_log_probs(anchor, s, temperature=cfg.sample_temperature)
         stats["anchor_kl"] = 0.0
+        held = torch.ones(n, dtype=torch.bool)
+        if cfg.anchor_min_agents > 0:
+            if s.episode_agents is None:
+                raise ValueError("anchor_min_agents needs the samples' episode_agents")
+            held = s.episode_agents >= cfg.anchor_min_agents
     kl_sum, kl_n, epochs_run, stopped = 0.0, 0, 0.0, False
     batches = max(math.ceil(n / cfg.minibatch), 1)
     for _ in range(cfg.epochs):
@@ -160,12 +165,14 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
                 loss = loss + (cfg.lambda_comm / sigma) * link_cost
             if anchor is not None:
                 # KL(anchor || policy) of the action and of each real candidate's link decision
-                ra = ref_act[idx]
-                akl = (ra.exp() * (ra - logp_all)).sum(-1).mean()
+                # averaged over the held rows only (anchor_min_agents), so the weight keeps its meaning there
+                ra, h = ref_act[idx], held[idx].to(logp_all.dtype)
+                per_row = (ra.exp() * (ra - logp_all)).sum(-1)
                 if ref_link is not None:
                     rl = ref_link[idx]
                     lkl = (rl.exp() * (rl - lpl)).sum(-1)
-                    akl = akl + (lkl * b.cand_mask.float()).sum(-1).mean()
+                    per_row = per_row + (lkl * b.cand_mask.float()).sum(-1)
+                akl = (per_row * h).sum() / h.sum().clamp(min=1.0)
                 loss = loss + cfg.anchor_kl_coef * akl
                 stats["anchor_kl"] += float(akl.detach())
             if bc_on:
