@@ -6,7 +6,9 @@
 * ``NAME.json``: the model card (feature spec, sizes, training recipe, evaluation summary, sha256 of files).
 
 Both graphs take raw features (normalisation is inside), have a dynamic batch axis, opset 18, and hold their
-weights inline (no ``.onnx.data`` file). The dynamo exporter is tried first and the legacy (TorchScript)
+weights inline (no ``.onnx.data`` file). The policy graph is the network's function rewritten for inference
+(:class:`_PolicyGraph`: normalisations and the attention's value path folded into other weights), so it holds
+fewer weights than the network has parameters (paper widths: 1.16 M against 1.35 M). The dynamo exporter is tried first and the legacy (TorchScript)
 exporter is the fallback; either result is checked against torch with onnxruntime before the card is written.
 """
 
