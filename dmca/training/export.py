@@ -8,8 +8,9 @@
 Both graphs take raw features (normalisation is inside), have a dynamic batch axis, opset 18, and hold their
 weights inline (no ``.onnx.data`` file). The policy graph is the network's function rewritten for inference
 (:class:`_PolicyGraph`: normalisations and the attention's value path folded into other weights), so it holds
-fewer weights than the network has parameters (paper widths: 1.16 M against 1.35 M). The dynamo exporter is tried first and the legacy (TorchScript)
-exporter is the fallback; either result is checked against torch with onnxruntime before the card is written.
+fewer weights than the network has parameters (paper widths: 1.16 M against 1.35 M). The dynamo exporter is
+tried first and the legacy (TorchScript) exporter is the fallback; either result is checked against torch with
+onnxruntime before the card is written.
 """
 
 from __future__ import annotations
