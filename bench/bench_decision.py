@@ -15,7 +15,9 @@ agent sees its 10 nearest neighbours and has 3 candidates. Measured:
 
 ``--against OTHER`` adds ``interleaved``: the whole decision of ``--model`` and of ``OTHER`` (a name or a card
 path, e.g. an older export of the same weights) timed call by call in turn, so both see the same machine
-state; on a shared host the ratio of the two is worth more than either figure alone.
+state; on a shared host the ratio of the two is worth more than either figure alone. ``--features-against
+FILE`` does the same for the feature builder: FILE is a Python file with a ``build_features`` (e.g. an older
+revision: ``git show REV:dmca/agent/features.py > /tmp/features_old.py``); its outputs are checked equal first.
 
 Prints one JSON object.
 """
@@ -23,9 +25,11 @@ Prints one JSON object.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
@@ -59,11 +63,27 @@ def _time(fn, calls: int, warmup: int = 50) -> list[int]:
     return out
 
 
+def _interleaved(f, g, calls: int) -> tuple[dict[str, float], dict[str, float]]:
+    """Time ``f`` and ``g`` call by call in turn, so both see the same machine state."""
+    times: tuple[list[int], list[int]] = ([], [])
+    for fn in (f, g):
+        for _ in range(50):
+            fn()
+    for _ in range(calls):
+        for fn, out in zip((f, g), times):
+            t0 = time.perf_counter_ns()
+            fn()
+            out.append(time.perf_counter_ns() - t0)
+    return _stats(times[0]), _stats(times[1])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--model", default="untrained", help="model name in models/ or a card path")
     ap.add_argument("--calls", type=int, default=3000, help="timed calls per measurement (>= 2000)")
     ap.add_argument("--against", default=None, help="a second model timed call by call against --model")
+    ap.add_argument("--features-against", default=None, metavar="FILE",
+                    help="a Python file with another build_features, timed call by call against this one")
     args = ap.parse_args()
 
     n = 30
@@ -122,20 +142,23 @@ def main() -> None:
     }
     if args.against:
         other = OnnxDmcaPolicy(args.against, link_rule="learned", verify_sha256=False)
-        fns = (lambda: pol.act(obs1, lookup), lambda: other.act(obs1, lookup))
-        times: tuple[list[int], list[int]] = ([], [])
-        for fn in fns:
-            for _ in range(50):
-                fn()
-        for _ in range(args.calls):
-            for fn, out in zip(fns, times):
-                t0 = time.perf_counter_ns()
-                fn()
-                out.append(time.perf_counter_ns() - t0)
-        a, b = _stats(times[0]), _stats(times[1])
+        a, b = _interleaved(lambda: pol.act(obs1, lookup), lambda: other.act(obs1, lookup), args.calls)
         res["interleaved"] = {
             "model": a, "against": {"name": str(args.against), **b},
             "p50_ratio_model_over_against": round(a["p50_us"] / b["p50_us"], 3),
+        }
+    if args.features_against:
+        spec = importlib.util.spec_from_file_location("features_against", args.features_against)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules["features_against"] = mod  # its dataclasses look their module up
+        spec.loader.exec_module(mod)
+        theirs_spec = mod.FeatureSpec(**pol.spec.to_dict())
+        ours, theirs = pol.features(obs1), mod.build_features(obs1, theirs_spec)
+        same = all(np.array_equal(getattr(ours, f), getattr(theirs, f)) for f in ours.__dataclass_fields__)
+        a, b = _interleaved(lambda: pol.features(obs1), lambda: mod.build_features(obs1, theirs_spec), args.calls)
+        res["features_interleaved"] = {
+            "ours": a, "against": {"file": str(args.features_against), **b}, "outputs_equal": same,
+            "p50_ratio_ours_over_against": round(a["p50_us"] / b["p50_us"], 3),
         }
     print(json.dumps(res, indent=2))
 
