@@ -133,7 +133,7 @@ class _PackedLSTM(nn.Module):
     def forward(self, x: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
         """(B, T, D) raw steps in slot order, (B, T) bool -> (B, hidden) h after running the present steps
         from the last slot to the first (0 if none is present)."""
-        B, T = present.shape
+        T = present.shape[1]
         if T != self.steps:
             raise ValueError(f"expected {self.steps} LSTM steps, got {T}")
         if T <= _TABLE_STEPS:  # one row of a precomputed table per mask: far fewer graph nodes than a sort
@@ -173,7 +173,7 @@ class _PolicyGraph(nn.Module):
         cfg = net.config
         self.attention = cfg.encoder == "attention"
         n_ego, n_out = EGO_DIM, net.policy_head.out_features
-        e_o_dim = cfg.att_out if cfg.encoder == "attention" else cfg.lstm_hidden
+        e_o_dim = cfg.att_out if self.attention else cfg.lstm_hidden
         w1 = net.nav[0].weight.double()  # columns: [ego, e_o, e_c]
         w1_o, w1_c = w1[:, n_ego : n_ego + e_o_dim], w1[:, n_ego + e_o_dim :]
         w_ego, b = _fold_input_affine(net.nav[0].weight[:, :n_ego], net.nav[0].bias, net.ego_offset, net.ego_scale)
