@@ -204,6 +204,8 @@ def test_shipped_configs_load(path):
     ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be 'orca' or 'bvc'"),
     ("anchor_kl_coef = 0.1\n", "needs init_checkpoint"),
     ("anchor_min_agents = -1\n", "anchor_min_agents must be >= 0"),
+    ("anchor_max_agents = -1\n", "anchor_max_agents must be >= 0"),
+    ("anchor_min_agents = 20\nanchor_max_agents = 10\n", "and >= anchor_min_agents"),
     ("comm_goal = true\ncommunicate = false\n", "comm_goal needs communicate"),
     ("sample_temperature = 0.0\n", "sample_temperature must be in"),
     ("sample_temperature = 1.5\n", "sample_temperature must be in"),
@@ -477,9 +479,10 @@ def test_anchor_kl_holds_the_update_near_the_start():
 
     from dmca.training.train import anchor_log_probs, ppo_update
 
-    def drift(coef: float, min_agents: int = 0) -> tuple[float, float]:
+    def drift(coef: float, min_agents: int = 0, max_agents: int = 0) -> tuple[float, float]:
         cfg = TrainConfig(nav_layers=[32, 32], lr=3e-3, epochs=6, minibatch=64, anchor_kl_coef=coef,
-                          entropy_coef=0.0, link_entropy_coef=0.0, anchor_min_agents=min_agents)
+                          entropy_coef=0.0, link_entropy_coef=0.0, anchor_min_agents=min_agents,
+                          anchor_max_agents=max_agents)
         torch.manual_seed(0)
         net = make_net(cfg)
         anchor = copy.deepcopy(net).requires_grad_(False)
@@ -500,6 +503,10 @@ def test_anchor_kl_holds_the_update_near_the_start():
     # anchor_min_agents: a 6-agent episode is held from 6 agents up and free from 7 (as without the anchor)
     assert drift(20.0, min_agents=6) == (held_a, held_l)
     assert drift(20.0, min_agents=7) == (free_a, free_l)
+    # anchor_max_agents, the converse: held up to 6 agents, free below that bound
+    assert drift(20.0, max_agents=6) == (held_a, held_l)
+    assert drift(20.0, max_agents=5) == (free_a, free_l)
+    assert drift(20.0, min_agents=6, max_agents=6) == (held_a, held_l)
 
 
 def test_comm_goal_fine_tune_starts_from_the_same_policy(tmp_path):

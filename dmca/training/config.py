@@ -92,6 +92,9 @@ class TrainConfig:
     anchor_min_agents: int = 0
     """The anchor acts only on agent-steps of episodes with at least this many agents, >= 0 (0: on all): frees
     the small scenes to move while the dense ones are held."""
+    anchor_max_agents: int = 0
+    """The anchor acts only on agent-steps of episodes with at most this many agents, >= 0 (0: no bound): the
+    converse, holds the small scenes while the dense ones move."""
     episode_weight_power: float = 0.0
     """p in [0, 2]: each agent-step's policy-gradient term is weighted by (agents in its episode)^-p, the weights
     normalised to mean 1 (0: every agent-step the same, so a 30-agent circle outweighs a 4-agent one ~20x;
@@ -162,6 +165,9 @@ class TrainConfig:
         if cfg.anchor_min_agents < 0:
             raise UserError(f"config {p}: anchor_min_agents must be >= 0 (0: the anchor acts on every episode), "
                             f"got {cfg.anchor_min_agents}")
+        if cfg.anchor_max_agents < 0 or 0 < cfg.anchor_max_agents < cfg.anchor_min_agents:
+            raise UserError(f"config {p}: anchor_max_agents must be >= 0 (0: no bound) and >= anchor_min_agents, "
+                            f"got {cfg.anchor_max_agents}")
         if not 0.0 <= cfg.episode_weight_power <= 2.0:
             raise UserError(f"config {p}: episode_weight_power must be in [0, 2] (0: off), got "
                             f"{cfg.episode_weight_power}")

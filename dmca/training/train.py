@@ -120,10 +120,13 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
         ref_act, ref_link = anchor_log_probs(anchor, s, temperature=cfg.sample_temperature)
         stats["anchor_kl"] = 0.0
         held = torch.ones(n, dtype=torch.bool)
-        if cfg.anchor_min_agents > 0:
+        if cfg.anchor_min_agents > 0 or cfg.anchor_max_agents > 0:
             if s.episode_agents is None:
-                raise ValueError("anchor_min_agents needs the samples' episode_agents")
-            held = s.episode_agents >= cfg.anchor_min_agents
+                raise ValueError("anchor_min_agents / anchor_max_agents need the samples' episode_agents")
+            if cfg.anchor_min_agents > 0:
+                held &= s.episode_agents >= cfg.anchor_min_agents
+            if cfg.anchor_max_agents > 0:
+                held &= s.episode_agents <= cfg.anchor_max_agents
     kl_sum, kl_n, epochs_run, stopped = 0.0, 0, 0.0, False
     batches = max(math.ceil(n / cfg.minibatch), 1)
     for _ in range(cfg.epochs):
@@ -165,7 +168,7 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
                 loss = loss + (cfg.lambda_comm / sigma) * link_cost
             if anchor is not None:
                 # KL(anchor || policy) of the action and of each real candidate's link decision
-                # averaged over the held rows only (anchor_min_agents), so the weight keeps its meaning there
+                # averaged over the held rows only (anchor_min/max_agents), so the weight keeps its meaning there
                 ra, h = ref_act[idx], held[idx].to(logp_all.dtype)
                 per_row = (ra.exp() * (ra - logp_all)).sum(-1)
                 if ref_link is not None:
