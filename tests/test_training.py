@@ -503,7 +503,7 @@ def test_anchor_kl_holds_the_update_near_the_start():
     # anchor_min_agents: a 6-agent episode is held from 6 agents up and free from 7 (as without the anchor)
     assert drift(20.0, min_agents=6) == (held_a, held_l)
     assert drift(20.0, min_agents=7) == (free_a, free_l)
-    # anchor_max_agents, the converse: held up to 6 agents, free below that bound
+    # anchor_max_agents, the converse: the 6-agent episode is held under a bound of 6 and free under one of 5
     assert drift(20.0, max_agents=6) == (held_a, held_l)
     assert drift(20.0, max_agents=5) == (free_a, free_l)
     assert drift(20.0, min_agents=6, max_agents=6) == (held_a, held_l)
