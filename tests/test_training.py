@@ -254,7 +254,7 @@ def test_link_cost_lowers_link_probability_with_either_credit():
 
 
 @pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12", "stage15", "stage15b",
-                                        "stage16", "stage16b", "stage17"])
+                                        "stage16", "stage16b", "stage17", "stage32"])
 def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     from dmca.training.curriculum import CURRICULA, training_batch
 
@@ -300,6 +300,18 @@ def test_stage16_and_17_curricula_weight_crossings_up_in_turn():
     assert shares[0] == 0.0
     assert shares[1] < shares[2] < shares[3]
     assert 0.25 < shares[3] < 0.45
+
+
+def test_stage32_curriculum_weights_the_thirty_agent_swap_up_from_stage17():
+    from dmca.training.curriculum import training_batch
+
+    def swap30_share(curriculum: str) -> float:
+        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+        return sum(s.name.startswith("swap") and len(s.starts) == 30 for s in batch) / len(batch)
+
+    base, heavy = swap30_share("stage17"), swap30_share("stage32")
+    assert base < 0.1
+    assert 0.12 < heavy < 0.3
 
 
 def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():

@@ -118,7 +118,8 @@ class TrainConfig:
     the weight on 20-30-agent swaps and circles) or 'no_circles' (swaps and crowds; circles only in phase 1's
     small quarter) or 'stage12' (stage 6 with 29 % of the episodes on 4-8-agent circles) or 'stage15' /
     'stage15b' (stage 6 with random crowds of 2-30 agents weighted up, 'b' more) or 'stage16' / 'stage16b'
-    (stage 6 plus two-stream crossings of 2-8 agents, 'b' twice as many) or 'stage17' (four times as many)."""
+    (stage 6 plus two-stream crossings of 2-8 agents, 'b' twice as many) or 'stage17' (four times as many) or
+    'stage32' (stage 17 with the 30-agent swap at ~13 % of the episodes instead of ~5 %)."""
     train_scenario: str = ""
     """If set ('NAME', 'NAME:N' or 'NAME:N:KEY=V'), every training/imitation episode is this scenario."""
     # -- validation ------------------------------------------------------------------------------------

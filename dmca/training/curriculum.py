@@ -106,10 +106,14 @@ PHASE16B = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 4.0)]
 # Seventeenth stage: stage 16b's crossings (25 % of phase 2's episodes) halved the collisions of two crossing
 # robots in 42 minutes (37 % -> 18 %) without losing a target cell; 'stage17' doubles them again (40 %).
 PHASE17 = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 8.0)]
+# Thirty-second stage: from stage 27 to 29 the reported 30-agent swap fell (SR 0.905 -> 0.865, CR 0.010 -> 0.058)
+# while the small circles sped up. In stage 17's table the 30-agent swap is ~5 % of a batch's episodes; here one
+# more swap entry of 30 agents alone lifts it to ~13 %, everything else at stage 17's weights.
+PHASE32 = PHASE17 + [("swap", (30,), (0.5,), 3.5)]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
              "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B,
-             "stage16": PHASE16, "stage16b": PHASE16B, "stage17": PHASE17}
+             "stage16": PHASE16, "stage16b": PHASE16B, "stage17": PHASE17, "stage32": PHASE32}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
