@@ -17,6 +17,7 @@ NAMES = sorted(SCENARIOS)
 SIZES = [(name, None) for name in NAMES] + [
     ("circle", 4), ("circle", 30), ("swap", 4), ("swap", 30), ("formation", 9), ("random", 25),
     ("selcomm_random", 24), ("group_swap", 6), ("obstacle_swap", 12), ("crossing", 8),
+    ("parked_column", 6), ("parked_column", 10),
 ]
 
 
@@ -127,6 +128,30 @@ def test_crossing_streams_meet_at_the_origin_at_angles_within_bounds() -> None:
         build("crossing", 2, angle_min=100.0, angle_max=50.0)
     with pytest.raises(UserError, match="spacing"):
         build("crossing", 4, radius=0.8)
+
+
+def test_parked_column_layout() -> None:
+    """The column holds n - trapped slots 1.5 m apart at x = 0; the parked robots start on their goals, the
+    docking ones start in front and go to the empty slots, the trapped ones start behind and go in front."""
+    for trial in range(10):
+        s = build("parked_column", 17, trial=trial, jitter=0.0)
+        parked, docking, trapped = slice(0, 13), slice(13, 15), slice(15, 17)
+        np.testing.assert_array_equal(s.starts[parked], s.goals[parked])
+        column = np.concatenate([s.goals[parked], s.goals[docking]])
+        assert np.all(column[:, 0] == 0.0)
+        np.testing.assert_allclose(np.diff(np.sort(column[:, 1])), 1.5)  # 15 slots, the swap-30's column
+        assert np.all((-6.0 <= s.starts[docking, 0]) & (s.starts[docking, 0] <= -3.0))
+        assert np.all(np.abs(s.starts[docking, 1] - s.goals[docking, 1]) <= 3.0)
+        assert np.all((2.0 <= s.starts[trapped, 0]) & (s.starts[trapped, 0] <= 4.5))
+        assert np.all((-6.0 <= s.goals[trapped, 0]) & (s.goals[trapped, 0] <= -4.0))
+    assert not np.array_equal(build("parked_column", 17, trial=1).goals, build("parked_column", 17, trial=2).goals)
+    assert build("parked_column", 8, trial=0, docking=0, trapped=3).n_agents == 8
+    with pytest.raises(UserError, match="not valid"):
+        build("parked_column", 5)
+    with pytest.raises(UserError, match="at least"):
+        build("parked_column", 7, docking=3, trapped=3)
+    with pytest.raises(UserError, match="not both 0"):
+        build("parked_column", 8, docking=0, trapped=0)
 
 
 def test_group_swap_and_obstacle_swap() -> None:

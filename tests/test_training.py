@@ -254,7 +254,8 @@ def test_link_cost_lowers_link_probability_with_either_credit():
 
 
 @pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12", "stage15", "stage15b",
-                                        "stage16", "stage16b", "stage17", "stage32"])
+                                        "stage16", "stage16b", "stage17", "stage32", "stage34",
+                                        "stage34b"])
 def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     from dmca.training.curriculum import CURRICULA, training_batch
 
@@ -312,6 +313,20 @@ def test_stage32_curriculum_weights_the_thirty_agent_swap_up_from_stage17():
     base, heavy = swap30_share("stage17"), swap30_share("stage32")
     assert base < 0.1
     assert 0.12 < heavy < 0.3
+
+
+def test_stage34_curricula_add_the_parked_column_to_stage32_in_turn():
+    from dmca.training.curriculum import training_batch
+
+    def shares(curriculum: str) -> tuple[float, set[int]]:
+        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+        columns = [s for s in batch if s.name.startswith("parked_column")]
+        return len(columns) / len(batch), {len(s.starts) for s in columns}
+
+    (base, _), (a, sizes), (b, _) = map(shares, ("stage32", "stage34", "stage34b"))
+    assert base == 0.0
+    assert 0.04 < a < 0.1 < b < 0.2
+    assert sizes == {6, 10, 17}
 
 
 def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():

@@ -110,10 +110,18 @@ PHASE17 = PHASE6 + [("crossing", (2, 4, 6, 8), (0.2, 0.3, 0.5), 8.0)]
 # while the small circles sped up. In stage 17's table the 30-agent swap is ~5 % of a batch's episodes; here one
 # more swap entry of 30 agents alone lifts it to ~13 %, everything else at stage 17's weights.
 PHASE32 = PHASE17 + [("swap", (30,), (0.5,), 3.5)]
+# Thirty-fourth stage: on held-out 30-agent swaps (trials 300-319) 31 of the shipped policy's 70 failed robots were
+# stuck 14-21 m from their goals, 2-4 m behind the far team's column, which had parked and walled them in; 11 timed
+# out; most of the 28 collisions were neighbours docking into adjacent slots. Scenario `parked_column` isolates both
+# (at 17 robots its column has the swap-30's 15 rows; at 6 and 10 the way round is metres, not twenty). 'stage34'
+# adds it to stage 32's table at ~7 % of a batch's episodes, 'stage34b' at ~14 %.
+PHASE34 = PHASE32 + [("parked_column", (6, 10, 17), (0.5,), 2.6)]
+PHASE34B = PHASE32 + [("parked_column", (6, 10, 17), (0.5,), 5.8)]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
              "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B,
-             "stage16": PHASE16, "stage16b": PHASE16B, "stage17": PHASE17, "stage32": PHASE32}
+             "stage16": PHASE16, "stage16b": PHASE16B, "stage17": PHASE17, "stage32": PHASE32,
+             "stage34": PHASE34, "stage34b": PHASE34B}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [

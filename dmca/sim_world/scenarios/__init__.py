@@ -17,6 +17,7 @@ selcomm_random     8           0.3     10 m arena with 8 random disk obstacles, 
 group_swap         12          0.3     two groups of 6 swap past a slender wall (a line of disks)
 obstacle_swap      8           0.3     swap with disk obstacles on the centre line
 crossing           2           0.3     two single-file streams cross at a random angle in [30, 150] degrees
+parked_column      17          0.5     a column parked at its goals; 2 robots dock into it, 2 go round it
 =================  ==========  ======  ==================================================================
 """
 
@@ -34,6 +35,7 @@ from dmca.sim_world.scenarios import (
     formation,
     group_swap,
     obstacle_swap,
+    parked_column,
     random,
     selcomm_random,
     swap,
@@ -42,7 +44,7 @@ from dmca.sim_world.scenarios._common import JITTER, ScenarioSpec, jitter_starts
 
 SCENARIOS: dict[str, ScenarioSpec] = {
     m.SPEC.name: m.SPEC
-    for m in (circle, swap, formation, random, selcomm_random, group_swap, obstacle_swap, crossing)
+    for m in (circle, swap, formation, random, selcomm_random, group_swap, obstacle_swap, crossing, parked_column)
 }
 """Registry: scenario name -> :class:`ScenarioSpec`."""
 
