@@ -1,10 +1,14 @@
-"""Who a policy's agents collide with, when, and how far from their goals.
+"""Who a policy's agents collide with, when, and how far from their goals; and where the others that did not
+arrive ended up.
 
 For each agent count, every first collision of an agent is attributed to the nearest other body at that step:
 another agent that collides in the same step (``mutual``: two moving agents met), an agent parked at its goal
 (``parked``), an agent already stopped by an earlier collision (``wreck``), or a static obstacle. Also the
-median step of the collisions and the agents' median distance to their goals then. Greedy actions, the
-evaluation's engine and policies (``dmca eval`` specs: ``dmca``, ``dmca+none``, ``orca`` ...).
+median step of the collisions and the agents' median distance to their goals then. The agents that neither
+arrived nor collided are split into ``stuck`` and ``timeout`` (``dmca.sim_world.metrics``); for them, the median
+distance to their goals at the end, and how many ended ``walled`` in: with a robot parked at its goal nearer
+than any moving one, and their goal farther than that robot (a column of parked robots between them and home).
+Greedy actions, the evaluation's engine and policies (``dmca eval`` specs: ``dmca``, ``dmca+none``, ``orca`` ...).
 
 Usage: .venv/bin/python scripts/collision_breakdown.py --policy dmca --scenario swap --agents 20,30 \
     --trials 300-305
@@ -23,6 +27,7 @@ from dmca.errors import UserError
 from dmca.evaluation.cli import parse_agent_counts, parse_trial_range
 from dmca.evaluation.policies import make_policy
 from dmca.sim_world.engine import BatchedEngine
+from dmca.sim_world.metrics import STUCK, TIMEOUT, agent_outcomes
 from dmca.sim_world.scenarios import SCENARIOS, build
 
 KINDS = ("mutual", "parked", "wreck", "obstacle")
@@ -34,7 +39,7 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
     policy = make_policy(policy_spec)
     policy.reset(seed)
     kw = {"n": n} if radius is None else {"n": n, "radius": radius}
-    engine = BatchedEngine([build(scenario, trial=t, **kw) for t in trials], record=False)
+    engine = BatchedEngine([build(scenario, trial=t, **kw) for t in trials], record=True)
     kinds: Counter = Counter()
     steps, to_goal = [], []
     while not engine.done:
@@ -56,12 +61,28 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
             steps.append(int(engine.t))
             to_goal.append(float(np.hypot(*(engine.goal[b, i] - engine.pos[b, i]))))
     real = engine.agent_mask
+    left: Counter = Counter()
+    left_to_goal, walled = [], 0
+    for b, rec in enumerate(engine.records()):
+        out = agent_outcomes(rec)
+        for i in np.nonzero((out == STUCK) | (out == TIMEOUT))[0]:
+            left[out[i]] += 1
+            p = engine.pos[b, i]
+            home = float(np.hypot(*(engine.goal[b, i] - p)))
+            left_to_goal.append(home)
+            d = np.hypot(*(engine.pos[b] - p).T)
+            d[i] = np.inf
+            d[~real[b]] = np.inf
+            j = int(np.argmin(d))
+            walled += bool(engine.at_goal[b, j] and home > d[j])
     return {
         "policy": policy_spec, "scenario": scenario, "n": n, "trials": [trials.start, trials.stop - 1],
         "agents": int(real.sum()), "success_rate": float((engine.at_goal & real).sum() / real.sum()),
         "collided": int((engine.collided & real).sum()), **{k: kinds[k] for k in KINDS},
         "median_step": float(np.median(steps)) if steps else None,
         "median_to_goal_m": float(np.median(to_goal)) if to_goal else None,
+        "stuck": left[STUCK], "timeout": left[TIMEOUT], "walled": walled,
+        "left_median_to_goal_m": float(np.median(left_to_goal)) if left_to_goal else None,
     }
 
 
@@ -87,13 +108,16 @@ def main(argv: list[str] | None = None) -> int:
         for r in rows:
             print(json.dumps(r))
         return 0
-    print("| policy | scenario | N | SR | collided | " + " | ".join(KINDS) + " | median step | median to goal (m) |")
-    print("|---|---|---:|---:|---:|" + "---:|" * len(KINDS) + "---:|---:|")
+    print("| policy | scenario | N | SR | collided | " + " | ".join(KINDS) + " | median step | median to goal (m) "
+          "| stuck | timeout | walled | their median to goal (m) |")
+    print("|---|---|---:|---:|---:|" + "---:|" * len(KINDS) + "---:|---:|---:|---:|---:|---:|")
     for r in rows:
         med = "-" if r["median_step"] is None else f"{r['median_step']:.0f}"
         tg = "-" if r["median_to_goal_m"] is None else f"{r['median_to_goal_m']:.1f}"
+        lg = "-" if r["left_median_to_goal_m"] is None else f"{r['left_median_to_goal_m']:.1f}"
         print(f"| {r['policy']} | {r['scenario']} | {r['n']} | {r['success_rate']:.2f} | {r['collided']} | "
-              + " | ".join(str(r[k]) for k in KINDS) + f" | {med} | {tg} |")
+              + " | ".join(str(r[k]) for k in KINDS) + f" | {med} | {tg} | {r['stuck']} | {r['timeout']} | "
+              f"{r['walled']} | {lg} |")
     return 0
 
 

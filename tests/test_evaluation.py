@@ -188,6 +188,18 @@ def test_collision_breakdown_attributes_head_on_and_obstacle_hits():
         assert 0 < r["median_to_goal_m"] < 10
 
 
+def test_collision_breakdown_finds_robots_walled_in_behind_a_parked_column():
+    """ORCA's trapped robots stop behind the parked column (it has no plan round it): each of them is counted
+    once as stuck or timed out, and as walled in, since the parked robot nearest it is nearer than its goal."""
+    pytest.importorskip("numba")
+    r = json.loads(_collision_breakdown("--policy", "orca", "--scenario", "parked_column", "--agents", "17",
+                                        "--trials", "0-1", "--json").stdout)
+    assert r["collided"] == 0 and r["stuck"] + r["timeout"] >= 2
+    assert r["walled"] == r["stuck"] + r["timeout"]
+    assert r["success_rate"] == pytest.approx(1.0 - (r["stuck"] + r["timeout"]) / r["agents"])
+    assert r["left_median_to_goal_m"] > 4.0  # trapped robots start 6-10.5 m from their goals
+
+
 def _circle_paths(*args: str) -> subprocess.CompletedProcess:
     script = Path(__file__).resolve().parents[1] / "scripts" / "circle_paths.py"
     return subprocess.run([sys.executable, str(script), *args], capture_output=True, text=True, timeout=300)
