@@ -22,6 +22,7 @@ selcomm_random      selcomm_random     8, 16, 24                   ``--trials`` 
 group_swap          group_swap         12                          ``--trials`` (paper Fig. 10)
 obstacle_swap       obstacle_swap      8                           ``--trials`` (paper Fig. 6)
 crossing            crossing, r = 0.3  2, 4, 6, 8                  ``--random-trials`` (not in the paper)
+parked_column       parked_column      6, 10, 17                   ``--trials`` (not in the paper)
 ==================  =================  ==========================  =======================================
 
 Policies: the learned models of ``--models`` (default ``dmca,dmca-lc,ga3c``; a model missing from
@@ -172,6 +173,10 @@ PLANS: tuple[GridPlan, ...] = (
     GridPlan("obstacle_swap", "obstacle_swap", (8,), None, (4,), what="paper Fig. 6"),
     GridPlan("crossing", "crossing", (2, 4, 6, 8), 0.3, (2,), random_trials=True,
              what="not in the paper: two streams crossing at a random angle in [30, 150] degrees"),
+    GridPlan("parked_column", "parked_column", (6, 10, 17), 0.5, (6,),
+             what="not in the paper: the end of a dense swap, two robots docking into a parked column and two "
+                  "trapped behind it; the parked robots count as arrived, so at N = 17 SR runs from 13/17 = "
+                  "0.76 (no mover home) to 1.00"),
 )
 PLAN_BY_NAME = {p.name: p for p in PLANS}
 DEFAULT_MODELS = ("dmca", "dmca-lc", "ga3c")
