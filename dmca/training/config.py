@@ -120,7 +120,8 @@ class TrainConfig:
     'stage15b' (stage 6 with random crowds of 2-30 agents weighted up, 'b' more) or 'stage16' / 'stage16b'
     (stage 6 plus two-stream crossings of 2-8 agents, 'b' twice as many) or 'stage17' (four times as many) or
     'stage32' (stage 17 with the 30-agent swap at ~13 % of the episodes instead of ~5 %) or 'stage34' / 'stage34b'
-    (stage 32 plus the end of a dense swap, scenario parked_column, at ~7 % / ~14 % of the episodes)."""
+    (stage 32 plus the end of a dense swap, scenario parked_column, at ~7 % / ~14 % of the episodes) or
+    'stage35' / 'stage35b' (stage 34 plus obstacle swaps of 8 and 12 robots at ~6 % / ~11 % of the episodes)."""
     train_scenario: str = ""
     """If set ('NAME', 'NAME:N' or 'NAME:N:KEY=V'), every training/imitation episode is this scenario."""
     # -- validation ------------------------------------------------------------------------------------

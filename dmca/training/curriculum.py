@@ -117,11 +117,15 @@ PHASE32 = PHASE17 + [("swap", (30,), (0.5,), 3.5)]
 # adds it to stage 32's table at ~7 % of a batch's episodes, 'stage34b' at ~14 %.
 PHASE34 = PHASE32 + [("parked_column", (6, 10, 17), (0.5,), 2.6)]
 PHASE34B = PHASE32 + [("parked_column", (6, 10, 17), (0.5,), 5.8)]
+# Thirty-fifth stage: stage 34a's pick drove into the obstacle swap's disks (SR 0.94 -> 0.74 reported), a scene at
+# ~1 % of stage 34's episodes; 'stage35' / 'stage35b' add obstacle swaps of 8 and 12 robots at ~6 % / ~11 % of a batch's episodes.
+PHASE35 = PHASE34 + [("obstacle_swap", (8, 12), (None,), 2.0)]
+PHASE35B = PHASE34 + [("obstacle_swap", (8, 12), (None,), 4.0)]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
              "no_circles": PHASE8_NO_CIRCLES,
              "stage12": PHASE12, "stage15": PHASE15, "stage15b": PHASE15B,
              "stage16": PHASE16, "stage16b": PHASE16B, "stage17": PHASE17, "stage32": PHASE32,
-             "stage34": PHASE34, "stage34b": PHASE34B}
+             "stage34": PHASE34, "stage34b": PHASE34B, "stage35": PHASE35, "stage35b": PHASE35B}
 
 # Where ORCA does not deadlock: asymmetric layouts for the imitation data (the issue asks for this).
 IMITATION = [
