@@ -118,7 +118,8 @@ PHASE32 = PHASE17 + [("swap", (30,), (0.5,), 3.5)]
 PHASE34 = PHASE32 + [("parked_column", (6, 10, 17), (0.5,), 2.6)]
 PHASE34B = PHASE32 + [("parked_column", (6, 10, 17), (0.5,), 5.8)]
 # Thirty-fifth stage: stage 34a's pick drove into the obstacle swap's disks (SR 0.94 -> 0.74 reported), a scene at
-# ~1 % of stage 34's episodes; 'stage35' / 'stage35b' add obstacle swaps of 8 and 12 robots at ~6 % / ~11 % of a batch's episodes.
+# ~1 % of stage 34's episodes; 'stage35' / 'stage35b' add obstacle swaps of 8 and 12 robots at ~6 % / ~11 % of a
+# batch's episodes.
 PHASE35 = PHASE34 + [("obstacle_swap", (8, 12), (None,), 2.0)]
 PHASE35B = PHASE34 + [("obstacle_swap", (8, 12), (None,), 4.0)]
 CURRICULA = {"mixed": PHASE2, "dense": PHASE2_DENSE, "stage3": PHASE3, "stage6": PHASE6,
