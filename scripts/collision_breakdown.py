@@ -8,6 +8,7 @@ median step of the collisions and the agents' median distance to their goals the
 arrived nor collided are split into ``stuck`` and ``timeout`` (``dmca.sim_world.metrics``); for them, the median
 distance to their goals at the end, and how many ended ``walled`` in: with a robot parked at its goal nearer
 than any moving one, and their goal farther than that robot (a column of parked robots between them and home).
+For ``parked_column``, also how many of its docking and of its trapped robots got home.
 Greedy actions, the evaluation's engine and policies (``dmca eval`` specs: ``dmca``, ``dmca+none``, ``orca`` ...).
 
 Usage: .venv/bin/python scripts/collision_breakdown.py --policy dmca --scenario swap --agents 20,30 \
@@ -75,6 +76,12 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
             d[~real[b]] = np.inf
             j = int(np.argmin(d))
             walled += bool(engine.at_goal[b, j] and home > d[j])
+    roles = {}
+    if scenario == "parked_column":  # robots in order parked, docking, trapped (the scenario's defaults)
+        dock, trap = int(SCENARIOS[scenario].params["docking"]), int(SCENARIOS[scenario].params["trapped"])
+        arrived = engine.at_goal[:, :n]
+        roles = {"docking": dock * len(trials), "docking_home": int(arrived[:, n - trap - dock:n - trap].sum()),
+                 "trapped": trap * len(trials), "trapped_home": int(arrived[:, n - trap:].sum())}
     return {
         "policy": policy_spec, "scenario": scenario, "n": n, "trials": [trials.start, trials.stop - 1],
         "agents": int(real.sum()), "success_rate": float((engine.at_goal & real).sum() / real.sum()),
@@ -82,7 +89,7 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
         "median_step": float(np.median(steps)) if steps else None,
         "median_to_goal_m": float(np.median(to_goal)) if to_goal else None,
         "stuck": left[STUCK], "timeout": left[TIMEOUT], "walled": walled,
-        "left_median_to_goal_m": float(np.median(left_to_goal)) if left_to_goal else None,
+        "left_median_to_goal_m": float(np.median(left_to_goal)) if left_to_goal else None, **roles,
     }
 
 
@@ -118,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['policy']} | {r['scenario']} | {r['n']} | {r['success_rate']:.2f} | {r['collided']} | "
               + " | ".join(str(r[k]) for k in KINDS) + f" | {med} | {tg} | {r['stuck']} | {r['timeout']} | "
               f"{r['walled']} | {lg} |")
+        if "docking_home" in r:
+            print(f"\n{r['policy']}, parked_column N = {r['n']}: docking robots home {r['docking_home']} of "
+                  f"{r['docking']}, trapped robots home {r['trapped_home']} of {r['trapped']}")
     return 0
 
 

@@ -198,6 +198,9 @@ def test_collision_breakdown_finds_robots_walled_in_behind_a_parked_column():
     assert r["walled"] == r["stuck"] + r["timeout"]
     assert r["success_rate"] == pytest.approx(1.0 - (r["stuck"] + r["timeout"]) / r["agents"])
     assert r["left_median_to_goal_m"] > 4.0  # trapped robots start 6-10.5 m from their goals
+    # every mover that failed is one of the docking or trapped robots; the parked ones all count as home
+    assert r["docking"] == r["trapped"] == 4
+    assert r["docking_home"] + r["trapped_home"] + r["stuck"] + r["timeout"] == r["docking"] + r["trapped"]
 
 
 def _circle_paths(*args: str) -> subprocess.CompletedProcess:
