@@ -255,7 +255,7 @@ def test_link_cost_lowers_link_probability_with_either_credit():
 
 @pytest.mark.parametrize("curriculum", ["stage3", "stage6", "stage12", "stage15", "stage15b",
                                         "stage16", "stage16b", "stage17", "stage32", "stage34",
-                                        "stage34b"])
+                                        "stage34b", "stage35", "stage35b"])
 def test_dense_curricula_draw_every_scenario_up_to_thirty_agents(curriculum):
     from dmca.training.curriculum import CURRICULA, training_batch
 
@@ -327,6 +327,19 @@ def test_stage34_curricula_add_the_parked_column_to_stage32_in_turn():
     assert base == 0.0
     assert 0.04 < a < 0.1 < b < 0.2
     assert sizes == {6, 10, 17}
+
+
+def test_stage35_curricula_weight_obstacle_swaps_up_from_stage34_in_turn():
+    from dmca.training.curriculum import training_batch
+
+    def shares(curriculum: str) -> tuple[float, set[int]]:
+        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+        swaps = [s for s in batch if s.name.startswith("obstacle_swap")]
+        return len(swaps) / len(batch), {len(s.starts) for s in swaps}
+
+    (base, _), (a, sizes), (b, _) = map(shares, ("stage34", "stage35", "stage35b"))
+    assert base < 0.02 < a < 0.09 < b < 0.15
+    assert sizes == {8, 12}
 
 
 def test_no_circles_curriculum_keeps_circles_to_the_small_quarter():
