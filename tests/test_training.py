@@ -315,29 +315,24 @@ def test_stage32_curriculum_weights_the_thirty_agent_swap_up_from_stage17():
     assert 0.12 < heavy < 0.3
 
 
-def test_stage34_curricula_add_the_parked_column_to_stage32_in_turn():
+def _scene_share(curriculum: str, scene: str) -> tuple[float, set[int]]:
+    """Share of a 1024-episode phase-2 batch that is ``scene``, and the agent counts it comes in."""
     from dmca.training.curriculum import training_batch
 
-    def shares(curriculum: str) -> tuple[float, set[int]]:
-        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
-        columns = [s for s in batch if s.name.startswith("parked_column")]
-        return len(columns) / len(batch), {len(s.starts) for s in columns}
+    batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
+    picked = [s for s in batch if s.name.startswith(scene)]
+    return len(picked) / len(batch), {len(s.starts) for s in picked}
 
-    (base, _), (a, sizes), (b, _) = map(shares, ("stage32", "stage34", "stage34b"))
+
+def test_stage34_curricula_add_the_parked_column_to_stage32_in_turn():
+    (base, _), (a, sizes), (b, _) = (_scene_share(c, "parked_column") for c in ("stage32", "stage34", "stage34b"))
     assert base == 0.0
     assert 0.04 < a < 0.1 < b < 0.2
     assert sizes == {6, 10, 17}
 
 
 def test_stage35_curricula_weight_obstacle_swaps_up_from_stage34_in_turn():
-    from dmca.training.curriculum import training_batch
-
-    def shares(curriculum: str) -> tuple[float, set[int]]:
-        batch = training_batch(7, 1024, 3, phase1_iters=0, max_agents=30, curriculum=curriculum)
-        swaps = [s for s in batch if s.name.startswith("obstacle_swap")]
-        return len(swaps) / len(batch), {len(s.starts) for s in swaps}
-
-    (base, _), (a, sizes), (b, _) = map(shares, ("stage34", "stage35", "stage35b"))
+    (base, _), (a, sizes), (b, _) = (_scene_share(c, "obstacle_swap") for c in ("stage34", "stage35", "stage35b"))
     assert base < 0.02 < a < 0.09 < b < 0.15
     assert sizes == {8, 12}
 
