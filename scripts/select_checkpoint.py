@@ -10,7 +10,8 @@ makespan (the evaluation's time to goal), and each checkpoint the number of the 
 appear.
 
 ``--cells selection16`` adds the crossing scenario at N = 2, 4, 6, 8 (r = 0.3) to the selection cells (stage
-16's rule). ``--cells table4`` scores the small circles of the paper's Table 4 instead (r = 0.5, N = 2, 4,
+16's rule). ``--cells selection36`` adds the obstacle swap (N = 8) and the parked column (N = 17) to those (stage 36's
+rule). ``--cells table4`` scores the small circles of the paper's Table 4 instead (r = 0.5, N = 2, 4,
 6): a held-out replica of the links comparison in RESULTS.md (reported on trials 0-19), to compare the link rates of
 ``dmca`` and ``dmca-lc`` candidates without looking at the reported trials.
 
@@ -41,8 +42,11 @@ CELLS = ([("circle", n, 0.5) for n in (4, 6, 10, 20, 30)] + [("swap", n, 0.5) fo
          + [("circle", n, 0.2) for n in (20, 30)] + [("random", n, None) for n in (10, 20)])
 CROSSING_CELLS = [("crossing", n, 0.3) for n in (2, 4, 6, 8)]
 """Stage 16 on: two streams crossing at a random angle (the collisions random crowds fail on)."""
+STAGE36_CELLS = [("obstacle_swap", 8, None), ("parked_column", 17, None)]
+"""Stage 36 on: the obstacle swap (34a's pick traded it away unseen, 0.94 -> 0.74) and the end of a dense swap
+(its movers walled in behind a parked column, most of the 30-agent swap's failures)."""
 CELL_SETS = {"selection": CELLS, "table4": [("circle", n, 0.5) for n in (2, 4, 6)],
-             "selection16": CELLS + CROSSING_CELLS}
+             "selection16": CELLS + CROSSING_CELLS, "selection36": CELLS + CROSSING_CELLS + STAGE36_CELLS}
 TARGET_GRIDS = {"circle": "circle_r0.5", "swap": "swap"}
 """Selection cells at r = 0.5 -> the grid of the issue's target (reproduce.ISSUE3_TARGET) they stand for."""
 

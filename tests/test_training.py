@@ -209,6 +209,9 @@ def test_shipped_configs_load(path):
     ("comm_goal = true\ncommunicate = false\n", "comm_goal needs communicate"),
     ("sample_temperature = 0.0\n", "sample_temperature must be in"),
     ("sample_temperature = 1.5\n", "sample_temperature must be in"),
+    ("scene_gamma = { maze = 0.99 }\n", "scene_gamma key 'maze' is not a scenario"),
+    ("scene_gamma = { swap = 1.0 }\n", "scene_gamma.swap must be a number in"),
+    ('scene_gamma = { swap = "high" }\n', "scene_gamma.swap must be a number in"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
@@ -639,3 +642,21 @@ def test_episode_weighting_shifts_the_update_towards_small_episodes():
     assert weighted_small / weighted_big > 1.25 * (even_small / even_big)
     same = [build("circle", n=6, trial=0), build("circle", n=6, trial=1)]
     assert run(0.0, same)[0] == pytest.approx(run(1.0, same)[0], rel=1e-5)
+
+
+def test_scene_gamma_lengthens_the_horizon_of_the_named_scenario_only(tmp_path):
+    # The discount does not touch sampling, so one seed gives the same actions in all three rollouts; only the
+    # advantages of the episodes whose discount changed may move.
+    cfg = _small(tmp_path)
+    net = make_net(cfg)
+    scen = [build("swap", n=2, trial=0), build("parked_column", n=6, trial=0)]
+    runs = [rollout(net, scen, 60, g, 0.95, 0.0, torch.Generator().manual_seed(4))[0]
+            for g in (0.98, np.array([0.98, 0.98]), np.array([0.98, 0.995]))]
+    assert torch.equal(runs[0].action, runs[2].action)
+    assert torch.equal(runs[0].adv, runs[1].adv)
+    swap, column = runs[0].episode_agents == 2, runs[0].episode_agents == 6
+    assert torch.equal(runs[0].adv[swap], runs[2].adv[swap])
+    assert not torch.allclose(runs[0].adv[column], runs[2].adv[column])
+    good = tmp_path / "good.toml"
+    good.write_text("gamma = 0.98\nscene_gamma = { parked_column = 0.995 }\n")
+    assert TrainConfig.load(good).scene_gamma == {"parked_column": 0.995}

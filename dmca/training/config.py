@@ -64,6 +64,9 @@ class TrainConfig:
     """Adam learning rate of PPO."""
     gamma: float = 0.99
     """Discount per step."""
+    scene_gamma: dict = field(default_factory=dict)
+    """Discount per step for the episodes of the named scenarios, each in (0, 1), overriding gamma there (TOML:
+    ``scene_gamma = { parked_column = 0.995 }``): a longer horizon where the way home is a long detour."""
     gae_lambda: float = 0.95
     """GAE lambda."""
     clip: float = 0.2
@@ -176,6 +179,15 @@ class TrainConfig:
                             f"{cfg.episode_weight_power}")
         if not 0.0 < cfg.sample_temperature <= 1.0:
             raise UserError(f"config {p}: sample_temperature must be in (0, 1], got {cfg.sample_temperature}")
+        from dmca.sim_world.scenarios import SCENARIOS
+
+        for scene, g in cfg.scene_gamma.items():
+            if scene not in SCENARIOS:
+                raise UserError(f"config {p}: scene_gamma key {scene!r} is not a scenario; valid: "
+                                f"{', '.join(sorted(SCENARIOS))}")
+            if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0.0 < g < 1.0:
+                raise UserError(f"config {p}: scene_gamma.{scene} must be a number in (0, 1), got {g!r}")
+        cfg.scene_gamma = {k: float(v) for k, v in cfg.scene_gamma.items()}
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.comm_goal and not cfg.communicate:

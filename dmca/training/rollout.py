@@ -116,7 +116,7 @@ def rollout(
     net: torch.nn.Module,
     scenarios: list[Scenario],
     max_steps: int,
-    gamma: float,
+    gamma: float | np.ndarray,
     gae_lambda: float,
     lambda_comm: float,
     generator: torch.Generator,
@@ -137,6 +137,8 @@ def rollout(
     With ``teacher`` (same interface) and ``teacher_episodes`` (bool per scenario), the network still samples
     and executes its own actions, and the agent-steps of the marked episodes get the teacher's discrete
     action in ``Samples.bc_label`` (-1 elsewhere) for the auxiliary imitation loss of PPO.
+
+    ``gamma`` is one discount for every episode or one per scenario (TrainConfig.scene_gamma).
 
     ``temperature`` (TrainConfig.sample_temperature): actions and links are drawn from softmax(logits / T), and
     ``Samples.logp`` is their log-probability there.
@@ -226,6 +228,7 @@ def rollout(
     adv = np.zeros_like(V_)
     gae = np.zeros(A_total, dtype=np.float32)
     ret_total = R_.sum(axis=0)
+    gamma = np.repeat(np.broadcast_to(np.asarray(gamma, dtype=np.float32), (B,)), N)
     for t in range(T - 1, -1, -1):
         nxt_present = P_[t + 1] if t + 1 < T else np.zeros(A_total, dtype=bool)
         nxt_v = np.where(nxt_present, V_[t + 1] if t + 1 < T else 0.0, np.where(TERM_[t], 0.0, boot))

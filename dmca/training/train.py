@@ -406,7 +406,8 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         if teacher is not None:
             teacher.reset(cfg.seed * 100_003 + it)  # per iteration, so a resumed run labels exactly the same
             marked = np.array([sc.name.split("-")[0] in cfg.aux_bc_scenarios for sc in scen])
-        samples, st = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
+        gamma = np.array([cfg.scene_gamma.get(sc.name.split("-")[0], cfg.gamma) for sc in scen])
+        samples, st = rollout(net, scen, cfg.train_max_steps, gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
                               teacher=teacher, teacher_episodes=marked, temperature=cfg.sample_temperature)
         tu = time.time()
         upd = ppo_update(net, opt, samples, cfg, gen, anchor)
