@@ -107,7 +107,8 @@ class TrainConfig:
     """Weight of the cross-entropy to a teacher's discrete action in the episodes of aux_bc_scenarios, added to
     the PPO loss (0: off). The learner drives; the teacher only labels."""
     aux_bc_teacher: str = "orca"
-    """The labelling planner: 'orca' or 'bvc'."""
+    """The labelling planner: 'orca' or 'bvc' (every agent-step of those episodes), or 'column_end' (only the
+    robots trapped behind a parked column, with the way round its nearer end: training/column_teacher.py)."""
     aux_bc_scenarios: list = field(default_factory=lambda: ["swap"])
     """Scenario names whose agent-steps the teacher labels (ORCA deadlocks on circles: keep them out)."""
     # -- curriculum ------------------------------------------------------------------------------------
@@ -164,8 +165,9 @@ class TrainConfig:
 
         if cfg.curriculum not in CURRICULA:
             raise UserError(f"config {p}: curriculum must be one of {', '.join(CURRICULA)}, got {cfg.curriculum!r}")
-        if cfg.aux_bc_teacher not in ("orca", "bvc"):
-            raise UserError(f"config {p}: aux_bc_teacher must be 'orca' or 'bvc', got {cfg.aux_bc_teacher!r}")
+        if cfg.aux_bc_teacher not in ("orca", "bvc", "column_end"):
+            raise UserError(f"config {p}: aux_bc_teacher must be 'orca', 'bvc' or 'column_end', got "
+                            f"{cfg.aux_bc_teacher!r}")
         if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
         if cfg.anchor_min_agents < 0:

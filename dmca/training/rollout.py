@@ -136,7 +136,9 @@ def rollout(
 
     With ``teacher`` (same interface) and ``teacher_episodes`` (bool per scenario), the network still samples
     and executes its own actions, and the agent-steps of the marked episodes get the teacher's discrete
-    action in ``Samples.bc_label`` (-1 elsewhere) for the auxiliary imitation loss of PPO.
+    action in ``Samples.bc_label`` (-1 elsewhere) for the auxiliary imitation loss of PPO. A teacher with
+    ``labels(obs, scenarios, episodes, agents)`` (``column_teacher.ColumnEndTeacher``) gives the discrete
+    actions itself, -1 for the agents it does not teach.
 
     ``gamma`` is one discount for every episode or one per scenario (TrainConfig.scene_gamma).
 
@@ -179,7 +181,10 @@ def rollout(
             marked = np.flatnonzero(teacher_episodes[rows // N])
             if marked.size:
                 sub = obs.take(marked)
-                bc_label[marked] = expert_action(teacher.velocities(sub), sub.heading, sub.v_pref)
+                if hasattr(teacher, "labels"):  # a teacher of one skill labels some of these agents, -1 the rest
+                    bc_label[marked] = teacher.labels(sub, scenarios, rows[marked] // N, rows[marked] % N)
+                else:
+                    bc_label[marked] = expert_action(teacher.velocities(sub), sub.heading, sub.v_pref)
         speed, dpsi = discrete_to_command(act, obs.v_pref)
         prev_goal, prev_col = engine.at_goal.reshape(-1)[rows].copy(), engine.collided.reshape(-1)[rows].copy()
         engine.apply(rows, speed, dpsi, PolicyOutput(speed, dpsi, act, links=cmask, link_ids=feat.cand_ids,

@@ -204,6 +204,12 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
 
 def make_teacher(cfg: TrainConfig):
     """The planner that labels the auxiliary imitation (TrainConfig.aux_bc_teacher)."""
+    if cfg.aux_bc_teacher == "column_end":
+        from dmca.training.column_teacher import ColumnEndTeacher
+
+        teacher = ColumnEndTeacher()
+        teacher.reset(cfg.seed)
+        return teacher
     if cfg.aux_bc_teacher == "bvc":
         from dmca.agent.bvc import BvcPolicy
 
