@@ -55,8 +55,9 @@ def find_column(sc: Scenario) -> _Column | None:
     return _Column(x, float(ys.min()), float(ys.max()), float(sc.radii[parked].max()), trapped, side)
 
 
-def detour_target(col: _Column, agent: int, pos: np.ndarray, goal: np.ndarray, radius: float) -> np.ndarray:
-    """Where a trapped agent at ``pos`` should head now: along the column to its nearer end, past, then home."""
+def detour_target(col: _Column, agent: int, pos: np.ndarray, radius: float) -> np.ndarray | None:
+    """The waypoint a trapped agent at ``pos`` should head for now: along the column to its nearer end, then
+    past it; None once it is past, and heads home."""
     mid = 0.5 * (col.y_lo + col.y_hi)
     end = col.y_hi if pos[1] >= mid else col.y_lo
     s = 1.0 if pos[1] >= mid else -1.0
@@ -67,7 +68,7 @@ def detour_target(col: _Column, agent: int, pos: np.ndarray, goal: np.ndarray, r
         return np.array([col.x + col.side[agent] * max(depth, col.row_radius + radius + CLEAR_M), outside + s * 0.5])
     if depth > -PAST_M:
         return np.array([col.x - col.side[agent] * (PAST_M + 0.5), outside + s * 0.5])
-    return goal
+    return None
 
 
 def velocity_action(v: np.ndarray, heading: float, v_pref: float) -> int:
@@ -108,12 +109,13 @@ class ColumnEndTeacher:
             col = self._columns[b]
             if col is None or not col.trapped[j]:
                 continue
-            target = detour_target(col, j, obs.pos[i], obs.goal[i], float(obs.radius[i]))
-            if target is not obs.goal[i]:  # a waypoint: aim through it, so ORCA does not slow down for it
-                d = target - obs.pos[i]
-                target = obs.pos[i] + AIM_M * d / max(float(np.hypot(d[0], d[1])), 1e-9)
+            waypoint = detour_target(col, j, obs.pos[i], float(obs.radius[i]))
+            if waypoint is None:
+                aims.append(obs.goal[i])
+            else:  # aim through it, so ORCA does not slow down for it
+                d = waypoint - obs.pos[i]
+                aims.append(obs.pos[i] + AIM_M * d / max(float(np.hypot(d[0], d[1])), 1e-9))
             rows.append(i)
-            aims.append(target)
         if rows:
             sub = obs.take(np.array(rows))
             sub.goal = np.array(aims)

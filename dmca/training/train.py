@@ -408,11 +408,12 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         scen = training_batch(it, cfg.episodes_per_iter, cfg.seed, cfg.phase1_iters, cfg.phase2_max_agents,
                               cfg.train_scenario, cfg.curriculum)
         tr = time.time()
+        kinds = [sc.name.split("-")[0] for sc in scen]
         marked = None
         if teacher is not None:
             teacher.reset(cfg.seed * 100_003 + it)  # per iteration, so a resumed run labels exactly the same
-            marked = np.array([sc.name.split("-")[0] in cfg.aux_bc_scenarios for sc in scen])
-        gamma = np.array([cfg.scene_gamma.get(sc.name.split("-")[0], cfg.gamma) for sc in scen])
+            marked = np.array([k in cfg.aux_bc_scenarios for k in kinds])
+        gamma = np.array([cfg.scene_gamma.get(k, cfg.gamma) for k in kinds])
         samples, st = rollout(net, scen, cfg.train_max_steps, gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
                               teacher=teacher, teacher_episodes=marked, temperature=cfg.sample_temperature)
         tu = time.time()
