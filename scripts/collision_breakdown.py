@@ -27,9 +27,11 @@ import numpy as np
 from dmca.errors import UserError
 from dmca.evaluation.cli import parse_agent_counts, parse_trial_range
 from dmca.evaluation.policies import make_policy
+from dmca.sim_world.dynamics import GOAL_TOLERANCE
 from dmca.sim_world.engine import BatchedEngine
 from dmca.sim_world.metrics import STUCK, TIMEOUT, agent_outcomes
 from dmca.sim_world.scenarios import SCENARIOS, build
+from dmca.training.column_teacher import find_column
 
 KINDS = ("mutual", "parked", "wreck", "obstacle")
 
@@ -40,7 +42,8 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
     policy = make_policy(policy_spec)
     policy.reset(seed)
     kw = {"n": n} if radius is None else {"n": n, "radius": radius}
-    engine = BatchedEngine([build(scenario, trial=t, **kw) for t in trials], record=True)
+    scenarios = [build(scenario, trial=t, **kw) for t in trials]
+    engine = BatchedEngine(scenarios, record=True)
     kinds: Counter = Counter()
     steps, to_goal = [], []
     while not engine.done:
@@ -77,11 +80,14 @@ def breakdown(policy_spec: str, scenario: str, n: int, trials: range, radius: fl
             j = int(np.argmin(d))
             walled += bool(engine.at_goal[b, j] and home > d[j])
     roles = {}
-    if scenario == "parked_column":  # robots in order parked, docking, trapped (the scenario's defaults)
-        dock, trap = int(SCENARIOS[scenario].params["docking"]), int(SCENARIOS[scenario].params["trapped"])
+    if scenario == "parked_column":  # the column as the teacher of its way round reads it
+        columns = [find_column(sc) for sc in scenarios]
+        trapped = np.stack([c.trapped for c in columns])
+        parked = np.stack([np.linalg.norm(sc.starts - sc.goals, axis=1) <= GOAL_TOLERANCE for sc in scenarios])
+        docking = ~parked & ~trapped
         arrived = engine.at_goal[:, :n]
-        roles = {"docking": dock * len(trials), "docking_home": int(arrived[:, n - trap - dock:n - trap].sum()),
-                 "trapped": trap * len(trials), "trapped_home": int(arrived[:, n - trap:].sum())}
+        roles = {"docking": int(docking.sum()), "docking_home": int((arrived & docking).sum()),
+                 "trapped": int(trapped.sum()), "trapped_home": int((arrived & trapped).sum())}
     return {
         "policy": policy_spec, "scenario": scenario, "n": n, "trials": [trials.start, trials.stop - 1],
         "agents": int(real.sum()), "success_rate": float((engine.at_goal & real).sum() / real.sum()),
