@@ -55,12 +55,21 @@ def find_column(sc: Scenario) -> _Column | None:
     return _Column(x, float(ys.min()), float(ys.max()), float(sc.radii[parked].max()), trapped, side)
 
 
-def detour_target(col: _Column, agent: int, pos: np.ndarray, radius: float) -> np.ndarray | None:
-    """The waypoint a trapped agent at ``pos`` should head for now: along the column to its nearer end, then
-    past it; None once it is past, and heads home."""
-    mid = 0.5 * (col.y_lo + col.y_hi)
-    end = col.y_hi if pos[1] >= mid else col.y_lo
-    s = 1.0 if pos[1] >= mid else -1.0
+ENDS = ("nearer", "right")
+"""Which end of the column a trapped robot goes round: the nearer one, or the one on its right-hand side as it
+faces its goal across the column (the same for every robot of one side, wherever it stands)."""
+
+
+def detour_target(col: _Column, agent: int, pos: np.ndarray, radius: float,
+                  end_rule: str = "nearer") -> np.ndarray | None:
+    """The waypoint a trapped agent at ``pos`` should head for now: along the column to the end ``end_rule``
+    picks (see ENDS), then past it; None once it is past, and heads home."""
+    if end_rule == "right":
+        # facing -x (side +1) the right hand points to +y; facing +x (side -1), to -y
+        s = float(col.side[agent])
+    else:
+        s = 1.0 if pos[1] >= 0.5 * (col.y_lo + col.y_hi) else -1.0
+    end = col.y_hi if s > 0 else col.y_lo
     outside = end + s * (col.row_radius + radius + CLEAR_M)  # the lane round the end row
     depth = col.side[agent] * (pos[0] - col.x)  # > 0: still on its start side
     beyond = s * (pos[1] - outside) >= -0.2
@@ -83,9 +92,16 @@ def velocity_action(v: np.ndarray, heading: float, v_pref: float) -> int:
 
 
 class ColumnEndTeacher:
-    """Labels the trapped robots of a parked column with the detour round its nearer end; -1 elsewhere."""
+    """Labels the trapped robots of a parked column with the detour round one of its ends; -1 elsewhere.
 
-    def __init__(self) -> None:
+    ``end_rule`` (ENDS): 'nearer' needs the column's extent, which a robot in its middle cannot see, so a
+    memoryless learner sees both labels in the same view there; 'right' is a convention it can read off what it
+    sees (the wall ahead, its goal behind it)."""
+
+    def __init__(self, end_rule: str = "nearer") -> None:
+        if end_rule not in ENDS:
+            raise ValueError(f"end_rule must be one of {ENDS}, got {end_rule!r}")
+        self.end_rule = end_rule
         self._scenarios: list[Scenario] | None = None
         self._columns: dict[int, _Column | None] = {}
         # ORCA keeps the labelled robots off each other and the column on the way round: it is steered at the
@@ -109,7 +125,7 @@ class ColumnEndTeacher:
             col = self._columns[b]
             if col is None or not col.trapped[j]:
                 continue
-            waypoint = detour_target(col, j, obs.pos[i], float(obs.radius[i]))
+            waypoint = detour_target(col, j, obs.pos[i], float(obs.radius[i]), self.end_rule)
             if waypoint is None:
                 aims.append(obs.goal[i])
             else:  # aim through it, so ORCA does not slow down for it

@@ -91,7 +91,8 @@ class TrainConfig:
     """Gradient clipping."""
     anchor_kl_coef: float = 0.0
     """Weight of KL(start || policy), actions and links, on each rollout's states, the start being
-    init_checkpoint's weights (0: off): holds a fine-tune near the model it sets out to improve."""
+    init_checkpoint's weights, or the skill phase's when teacher_steps > 0 (0: off): holds a fine-tune near the
+    model it sets out to improve."""
     anchor_min_agents: int = 0
     """The anchor acts only on agent-steps of episodes with at least this many agents, >= 0 (0: on all): frees
     the small scenes to move while the dense ones are held."""
@@ -107,10 +108,24 @@ class TrainConfig:
     """Weight of the cross-entropy to a teacher's discrete action in the episodes of aux_bc_scenarios, added to
     the PPO loss (0: off). The learner drives; the teacher only labels."""
     aux_bc_teacher: str = "orca"
-    """The labelling planner: 'orca' or 'bvc' (every agent-step of those episodes), or 'column_end' (only the
-    robots trapped behind a parked column, with the way round its nearer end: training/column_teacher.py)."""
+    """The labelling planner: 'orca' or 'bvc' (every agent-step of those episodes), or 'column_end' / 'column_right'
+    (only the robots trapped behind a parked column, with the way round its nearer end / the end on their
+    right: training/column_teacher.py)."""
     aux_bc_scenarios: list = field(default_factory=lambda: ["swap"])
     """Scenario names whose agent-steps the teacher labels (ORCA deadlocks on circles: keep them out)."""
+    teacher_steps: int = 0
+    """Before PPO: Adam steps of the skill phase (0: none), imitating aux_bc_teacher on its labelled rows of
+    aux_bc_scenarios episodes while held to the starting policy everywhere else (training/skill_phase.py)."""
+    teacher_rounds: int = 3
+    """Skill-phase rounds; each first rolls out teacher_batches new batches with the current network driving."""
+    teacher_batches: int = 1
+    """Batches of episodes_per_iter episodes of aux_bc_scenarios rolled out per skill-phase round."""
+    teacher_hold_batches: int = 2
+    """Batches of the curriculum's episodes whose rows hold the rest of the policy (rolled out once)."""
+    teacher_lr: float = 1e-4
+    """Adam learning rate of the skill phase."""
+    teacher_hold_coef: float = 1.0
+    """Weight of KL(starting policy || policy) on the held rows against the labelled rows' cross-entropy."""
     # -- curriculum ------------------------------------------------------------------------------------
     phase1_iters: int = 60
     """Iterations with at most 4 agents (paper: simple scenarios first)."""
@@ -165,8 +180,8 @@ class TrainConfig:
 
         if cfg.curriculum not in CURRICULA:
             raise UserError(f"config {p}: curriculum must be one of {', '.join(CURRICULA)}, got {cfg.curriculum!r}")
-        if cfg.aux_bc_teacher not in ("orca", "bvc", "column_end"):
-            raise UserError(f"config {p}: aux_bc_teacher must be 'orca', 'bvc' or 'column_end', got "
+        if cfg.aux_bc_teacher not in ("orca", "bvc", "column_end", "column_right"):
+            raise UserError(f"config {p}: aux_bc_teacher must be 'orca', 'bvc', 'column_end' or 'column_right', got "
                             f"{cfg.aux_bc_teacher!r}")
         if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")
@@ -190,6 +205,10 @@ class TrainConfig:
             if isinstance(g, bool) or not isinstance(g, (int, float)) or not 0.0 < g < 1.0:
                 raise UserError(f"config {p}: scene_gamma.{scene} must be a number in (0, 1), got {g!r}")
         cfg.scene_gamma = {k: float(v) for k, v in cfg.scene_gamma.items()}
+        if cfg.teacher_steps < 0 or (cfg.teacher_steps > 0 and not cfg.init_checkpoint):
+            raise UserError(f"config {p}: teacher_steps must be >= 0 and needs init_checkpoint (the policy it holds)")
+        if cfg.teacher_steps > 0 and min(cfg.teacher_rounds, cfg.teacher_batches, cfg.teacher_hold_batches) < 1:
+            raise UserError(f"config {p}: teacher_rounds, teacher_batches and teacher_hold_batches must be >= 1")
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.comm_goal and not cfg.communicate:

@@ -204,10 +204,10 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
 
 def make_teacher(cfg: TrainConfig):
     """The planner that labels the auxiliary imitation (TrainConfig.aux_bc_teacher)."""
-    if cfg.aux_bc_teacher == "column_end":
+    if cfg.aux_bc_teacher in ("column_end", "column_right"):
         from dmca.training.column_teacher import ColumnEndTeacher
 
-        teacher = ColumnEndTeacher()
+        teacher = ColumnEndTeacher("right" if cfg.aux_bc_teacher == "column_right" else "nearer")
         teacher.reset(cfg.seed)
         return teacher
     if cfg.aux_bc_teacher == "bvc":
@@ -357,6 +357,14 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
         if cfg.init_checkpoint:
             net.load_state_dict(init_state(cfg))
             log(f"initialised from {cfg.init_checkpoint}")
+            if cfg.teacher_steps > 0:  # a run stopped during it starts it again: it takes minutes, not hours
+                from dmca.training.skill_phase import skill_phase
+
+                t_skill = time.time()
+                skill_phase(net, cfg, make_teacher(cfg), gen, log)
+                wall_before = time.time() - t_skill
+                torch.save({"model": net.state_dict(), "iteration": 0, "best": -math.inf, "wall_s": wall_before,
+                            "net_config": net.config.to_dict(), "train_config": cfg.to_dict()}, run / "skill_phase.pt")
         elif cfg.bc_episodes > 0:
             if not resume and warm_path.exists():
                 warm_path.unlink()
@@ -381,7 +389,9 @@ def _train(cfg: TrainConfig, resume: bool, max_iterations: int | None, stop: _St
     anchor = None
     if cfg.anchor_kl_coef > 0:  # rebuilt from the file on resume, so a resumed run pulls towards the same point
         anchor = make_net(cfg)
-        anchor.load_state_dict(init_state(cfg))
+        # after a skill phase PPO is held where it starts, with the skill, not where the phase started
+        anchor.load_state_dict(torch.load(run / "skill_phase.pt", weights_only=False)["model"]
+                               if cfg.teacher_steps > 0 else init_state(cfg))
         anchor.requires_grad_(False)
     end_iter = cfg.iterations if max_iterations is None else min(cfg.iterations, start_iter + max_iterations)
     bar = Progress(end_iter, "ppo", start=start_iter, deadline_s=cfg.wall_time_h * 3600 - wall_before)

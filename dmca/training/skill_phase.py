@@ -1,0 +1,106 @@
+"""The skill phase: one skill taught by a teacher before PPO, the rest of the policy held where it starts.
+
+Why a phase of its own (NOTES §7, stage 38): inside PPO the teacher's rows are 1-3 % of a batch, so its
+cross-entropy is either too light to be learnt (stage 37: the learner agreed with 22-30 % of the labels) or, when
+weighted up, a few hundred rows pull the whole network with Adam's full step and the rest of the policy falls
+apart (stage 38: training success 0.93 -> 0.65-0.85 in 40-70 iterations, agreement still below a third). Here the
+labelled rows get minibatches of their own, and every step also carries rows of the ordinary curriculum held to
+the starting policy by KL(start || policy), so what the skill does not touch stays put.
+
+Each round rolls out new episodes of ``aux_bc_scenarios`` (drawn from the curriculum's own entries for them) with
+the current network driving and the teacher labelling (DAgger), adds them to the labelled data and fits; the held
+rows are rolled out once, by the starting policy. Settings: ``TrainConfig.teacher_*``.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import torch
+
+from dmca.training.config import TrainConfig
+from dmca.training.curriculum import CURRICULA, _draw, training_batch
+from dmca.training.model import DMCANet
+from dmca.training.rollout import Samples, rollout
+
+LABEL_MINIBATCH = 512
+"""Labelled rows per step."""
+HOLD_MINIBATCH = 1024
+"""Held rows per step."""
+HOLD_CHECK = 8192
+"""Held rows kept out of the fit to measure the drift from the starting policy (at most a fifth of them)."""
+
+
+def _log_probs(net: DMCANet, s: Samples) -> torch.Tensor:
+    logits, _ = net(s.ego, s.obs, s.obs_mask, s.comm, s.links.float() * s.cand_mask.float())
+    return torch.log_softmax(logits, -1)
+
+
+@torch.no_grad()
+def _chunked_log_probs(net: DMCANet, s: Samples, chunk: int = 8192) -> torch.Tensor:
+    parts = [_log_probs(net, s.index(torch.arange(i, min(i + chunk, len(s))))) for i in range(0, len(s), chunk)]
+    return torch.cat(parts)
+
+
+def _kl(ref: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
+    return (ref.exp() * (ref - logp)).sum(-1).mean()
+
+
+def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, log) -> dict:
+    """Teach ``net`` (already at init_checkpoint) the teacher's skill in place; returns the last round's stats:
+    ``agree_before`` (the round's new labels the network already followed, greedy), ``agree_after`` (the same
+    rows after the fit), ``hold_kl`` (drift from the start on held-out rows) and the row counts."""
+    start = copy.deepcopy(net).requires_grad_(False)
+    seed = cfg.seed * 1_000_003 + 17  # apart from PPO's batches, which use (seed, iteration)
+    hold = Samples.concat([
+        rollout(start, training_batch(10_000 + k, cfg.episodes_per_iter, seed, 0, cfg.phase2_max_agents, "",
+                                      cfg.curriculum), cfg.train_max_steps, cfg.gamma, cfg.gae_lambda,
+                cfg.lambda_comm, gen, temperature=cfg.sample_temperature)[0]
+        for k in range(cfg.teacher_hold_batches)])
+    perm = torch.randperm(len(hold), generator=gen)
+    n_check = min(HOLD_CHECK, len(hold) // 5)
+    check, hold = hold.index(perm[:n_check]), hold.index(perm[n_check:])
+    ref_hold, ref_check = _chunked_log_probs(start, hold), _chunked_log_probs(start, check)
+    table = [e for e in CURRICULA[cfg.curriculum] if e[0] in cfg.aux_bc_scenarios]
+    if not table:
+        raise ValueError(f"no entry of curriculum {cfg.curriculum!r} is one of aux_bc_scenarios {cfg.aux_bc_scenarios}")
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.teacher_lr)
+    labelled: list[Samples] = []
+    steps_per_round = max(1, cfg.teacher_steps // cfg.teacher_rounds)
+    stats: dict = {}
+    for rnd in range(cfg.teacher_rounds):
+        new = []
+        for k in range(cfg.teacher_batches):
+            rng = np.random.default_rng([seed, rnd, k, 2])
+            scen = _draw(table, rng, cfg.episodes_per_iter, cfg.phase2_max_agents)
+            teacher.reset(seed + 7919 * rnd + k)
+            s, _ = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
+                           teacher=teacher, teacher_episodes=np.ones(len(scen), dtype=bool),
+                           temperature=cfg.sample_temperature)
+            new.append(s.index(torch.nonzero(s.bc_label >= 0).squeeze(1)))
+        fresh = Samples.concat(new)
+        if len(fresh) == 0:
+            raise ValueError(f"skill phase round {rnd}: the teacher labelled no rows of {cfg.aux_bc_scenarios}")
+        with torch.no_grad():
+            before = float((_chunked_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
+        labelled.append(fresh)
+        data = Samples.concat(labelled)
+        for _ in range(steps_per_round):
+            bl = data.index(torch.randint(len(data), (LABEL_MINIBATCH,), generator=gen))
+            j = torch.randint(len(hold), (HOLD_MINIBATCH,), generator=gen)
+            ce = torch.nn.functional.nll_loss(_log_probs(net, bl), bl.bc_label)
+            loss = ce + cfg.teacher_hold_coef * _kl(ref_hold[j], _log_probs(net, hold.index(j)))
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
+            opt.step()
+        with torch.no_grad():
+            after = float((_chunked_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
+            drift = float(_kl(ref_check, _chunked_log_probs(net, check)))
+        stats = {"round": rnd, "labelled_rows": len(data), "new_rows": len(fresh), "agree_before": before,
+                 "agree_after": after, "hold_kl": drift}
+        log(f"skill phase round {rnd}: {len(fresh)} new labelled rows ({len(data)} in all), the network followed "
+            f"{before:.3f} of the new labels before its {steps_per_round} steps and {after:.3f} after; drift from "
+            f"the start on held-out rows KL {drift:.4f}")
+    return stats
