@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from dmca.agent.orca import OrcaPolicy
@@ -32,8 +33,9 @@ def _drive(label_fn) -> tuple[int, int]:
     return int((engine.at_goal & trapped).sum()), int((engine.collided & trapped).sum())
 
 
-def test_the_teacher_brings_the_trapped_robots_round_the_column_where_orca_stays_stuck():
-    teacher = ColumnEndTeacher()
+@pytest.mark.parametrize("end_rule", ["nearer", "right"])
+def test_the_teacher_brings_the_trapped_robots_round_the_column_where_orca_stays_stuck(end_rule):
+    teacher = ColumnEndTeacher(end_rule)
     home, collided = _drive(lambda scen, rows, obs: teacher.labels(obs, scen, rows // N, rows % N))
     assert (home, collided) == (20, 0)
     orca = OrcaPolicy()

@@ -9,7 +9,8 @@ the starting policy by KL(start || policy), so what the skill does not touch sta
 
 Each round rolls out new episodes of ``aux_bc_scenarios`` (drawn from the curriculum's own entries for them) with
 the current network driving and the teacher labelling (DAgger), adds them to the labelled data and fits; the held
-rows are rolled out once, by the starting policy. Settings: ``TrainConfig.teacher_*``.
+rows are rolled out once, by the starting policy. The labels are actions: the link selector, an MLP of its own on
+the candidates' states, gets no gradient here and keeps the links it had. Settings: ``TrainConfig.teacher_*``.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def _kl(ref: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
 def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, log) -> dict:
     """Teach ``net`` (already at init_checkpoint) the teacher's skill in place; returns the last round's stats:
     ``agree_before`` (the round's new labels the network already followed, greedy), ``agree_after`` (the same
-    rows after the fit), ``hold_kl`` (drift from the start on held-out rows) and the row counts."""
+    rows after the fit), ``agree_start`` (the first round's ``agree_before``: the starting policy's), ``hold_kl``
+    (drift from the start on held-out rows) and the row counts."""
     start = copy.deepcopy(net).requires_grad_(False)
     seed = cfg.seed * 1_000_003 + 17  # apart from PPO's batches, which use (seed, iteration)
     hold = Samples.concat([
@@ -69,6 +71,7 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
     labelled: list[Samples] = []
     steps_per_round = max(1, cfg.teacher_steps // cfg.teacher_rounds)
     stats: dict = {}
+    agree_start = 0.0
     for rnd in range(cfg.teacher_rounds):
         new = []
         for k in range(cfg.teacher_batches):
@@ -85,6 +88,8 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
         with torch.no_grad():
             before = float((_chunked_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
         labelled.append(fresh)
+        if rnd == 0:
+            agree_start = before
         data = Samples.concat(labelled)
         for _ in range(steps_per_round):
             bl = data.index(torch.randint(len(data), (LABEL_MINIBATCH,), generator=gen))
@@ -98,8 +103,8 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
         with torch.no_grad():
             after = float((_chunked_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
             drift = float(_kl(ref_check, _chunked_log_probs(net, check)))
-        stats = {"round": rnd, "labelled_rows": len(data), "new_rows": len(fresh), "agree_before": before,
-                 "agree_after": after, "hold_kl": drift}
+        stats = {"round": rnd, "labelled_rows": len(data), "new_rows": len(fresh), "agree_start": agree_start,
+                 "agree_before": before, "agree_after": after, "hold_kl": drift}
         log(f"skill phase round {rnd}: {len(fresh)} new labelled rows ({len(data)} in all), the network followed "
             f"{before:.3f} of the new labels before its {steps_per_round} steps and {after:.3f} after; drift from "
             f"the start on held-out rows KL {drift:.4f}")
