@@ -33,7 +33,7 @@ def _drive(label_fn) -> tuple[int, int]:
     return int((engine.at_goal & trapped).sum()), int((engine.collided & trapped).sum())
 
 
-@pytest.mark.parametrize("end_rule", ["nearer", "right"])
+@pytest.mark.parametrize("end_rule", ["nearer", "right", "left"])
 def test_the_teacher_brings_the_trapped_robots_round_the_column_where_orca_stays_stuck(end_rule):
     teacher = ColumnEndTeacher(end_rule)
     home, collided = _drive(lambda scen, rows, obs: teacher.labels(obs, scen, rows // N, rows % N))

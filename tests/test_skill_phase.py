@@ -73,7 +73,7 @@ def test_bad_skill_phase_settings_are_refused_in_one_line(tmp_path, text, messag
         TrainConfig.load(p)
 
 
-def test_the_right_hand_teacher_picks_one_end_per_side_wherever_the_robot_stands():
+def test_the_right_and_left_hand_teachers_pick_one_end_per_side_wherever_the_robot_stands():
     from dmca.sim_world.scenarios import build
     from dmca.training.column_teacher import detour_target, find_column
 
@@ -81,10 +81,12 @@ def test_the_right_hand_teacher_picks_one_end_per_side_wherever_the_robot_stands
     ys = np.linspace(col.y_lo - 1.0, col.y_hi + 1.0, 9)
     for agent in np.flatnonzero(col.trapped):
         side = col.side[agent]
-        aims = [detour_target(col, agent, np.array([side * 3.0, y]), 0.5, "right") for y in ys]
-        # right hand of a robot facing -x (side +1) is +y; of one facing +x, -y
-        assert all(np.sign(a[1] - 0.5 * (col.y_lo + col.y_hi)) == side for a in aims)
+        mid = 0.5 * (col.y_lo + col.y_hi)
+        # right hand of a robot facing -x (side +1) is +y; of one facing +x, -y; the left hand the other way
+        for rule, sign in (("right", side), ("left", -side)):
+            aims = [detour_target(col, agent, np.array([side * 3.0, y]), 0.5, rule) for y in ys]
+            assert all(np.sign(a[1] - mid) == sign for a in aims)
         nearer = [detour_target(col, agent, np.array([side * 3.0, y]), 0.5) for y in ys]
-        assert {np.sign(a[1] - 0.5 * (col.y_lo + col.y_hi)) for a in nearer} == {-1.0, 1.0}
+        assert {np.sign(a[1] - mid) for a in nearer} == {-1.0, 1.0}
     with pytest.raises(ValueError, match="end_rule"):
-        ColumnEndTeacher("left")
+        ColumnEndTeacher("up")

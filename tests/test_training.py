@@ -201,7 +201,7 @@ def test_shipped_configs_load(path):
 
 @pytest.mark.parametrize("text, message", [
     ('curriculum = "hardest"\n', "curriculum must be one of mixed, dense"),
-    ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be 'orca', 'bvc', 'column_end' or 'column_right'"),
+    ('aux_bc_teacher = "rvo"\n', "aux_bc_teacher must be one of orca, bvc, column_end, column_right, column_left"),
     ("anchor_kl_coef = 0.1\n", "needs init_checkpoint"),
     ("anchor_min_agents = -1\n", "anchor_min_agents must be >= 0"),
     ("anchor_max_agents = -1\n", "anchor_max_agents must be >= 0"),

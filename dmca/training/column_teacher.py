@@ -55,18 +55,18 @@ def find_column(sc: Scenario) -> _Column | None:
     return _Column(x, float(ys.min()), float(ys.max()), float(sc.radii[parked].max()), trapped, side)
 
 
-ENDS = ("nearer", "right")
-"""Which end of the column a trapped robot goes round: the nearer one, or the one on its right-hand side as it
-faces its goal across the column (the same for every robot of one side, wherever it stands)."""
+ENDS = ("nearer", "right", "left")
+"""Which end of the column a trapped robot goes round: the nearer one, or the one on its right- / left-hand side
+as it faces its goal across the column (the same for every robot of one side, wherever it stands)."""
 
 
 def detour_target(col: _Column, agent: int, pos: np.ndarray, radius: float,
                   end_rule: str = "nearer") -> np.ndarray | None:
     """The waypoint a trapped agent at ``pos`` should head for now: along the column to the end ``end_rule``
     picks (see ENDS), then past it; None once it is past, and heads home."""
-    if end_rule == "right":
+    if end_rule in ("right", "left"):
         # facing -x (side +1) the right hand points to +y; facing +x (side -1), to -y
-        s = float(col.side[agent])
+        s = float(col.side[agent]) * (1.0 if end_rule == "right" else -1.0)
     else:
         s = 1.0 if pos[1] >= 0.5 * (col.y_lo + col.y_hi) else -1.0
     end = col.y_hi if s > 0 else col.y_lo

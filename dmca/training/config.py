@@ -11,6 +11,10 @@ import tomllib
 
 from dmca.errors import UserError
 
+COLUMN_TEACHERS = {"column_end": "nearer", "column_right": "right", "column_left": "left"}
+"""aux_bc_teacher names of the parked column's teacher and the end each sends a trapped robot round
+(training/column_teacher.py, ENDS)."""
+
 
 @dataclass
 class TrainConfig:
@@ -108,9 +112,9 @@ class TrainConfig:
     """Weight of the cross-entropy to a teacher's discrete action in the episodes of aux_bc_scenarios, added to
     the PPO loss (0: off). The learner drives; the teacher only labels."""
     aux_bc_teacher: str = "orca"
-    """The labelling planner: 'orca' or 'bvc' (every agent-step of those episodes), or 'column_end' / 'column_right'
-    (only the robots trapped behind a parked column, with the way round its nearer end / the end on their
-    right: training/column_teacher.py)."""
+    """The labelling planner: 'orca' or 'bvc' (every agent-step of those episodes), or one of COLUMN_TEACHERS (only
+    the robots trapped behind a parked column, with the way round its nearer end, or the end on their right /
+    left: training/column_teacher.py)."""
     aux_bc_scenarios: list = field(default_factory=lambda: ["swap"])
     """Scenario names whose agent-steps the teacher labels (ORCA deadlocks on circles: keep them out)."""
     teacher_steps: int = 0
@@ -180,8 +184,8 @@ class TrainConfig:
 
         if cfg.curriculum not in CURRICULA:
             raise UserError(f"config {p}: curriculum must be one of {', '.join(CURRICULA)}, got {cfg.curriculum!r}")
-        if cfg.aux_bc_teacher not in ("orca", "bvc", "column_end", "column_right"):
-            raise UserError(f"config {p}: aux_bc_teacher must be 'orca', 'bvc', 'column_end' or 'column_right', got "
+        if cfg.aux_bc_teacher not in ("orca", "bvc", *COLUMN_TEACHERS):
+            raise UserError(f"config {p}: aux_bc_teacher must be one of orca, bvc, {', '.join(COLUMN_TEACHERS)}; got "
                             f"{cfg.aux_bc_teacher!r}")
         if cfg.anchor_kl_coef < 0 or (cfg.anchor_kl_coef > 0 and not cfg.init_checkpoint):
             raise UserError(f"config {p}: anchor_kl_coef must be >= 0 and needs init_checkpoint (the anchor)")

@@ -34,7 +34,7 @@ import torch
 
 from dmca.signals import on_stop_signals
 from dmca.sim_world.dynamics import N_ACTIONS
-from dmca.training.config import TrainConfig
+from dmca.training.config import COLUMN_TEACHERS, TrainConfig
 from dmca.training.curriculum import imitation_batch, training_batch, validation_set
 from dmca.training.model import DMCANet, NetConfig, widen_for_comm_goal
 from dmca.training.rollout import Samples, evaluate_greedy, link_logp, rollout
@@ -204,10 +204,10 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
 
 def make_teacher(cfg: TrainConfig):
     """The planner that labels the auxiliary imitation (TrainConfig.aux_bc_teacher)."""
-    if cfg.aux_bc_teacher in ("column_end", "column_right"):
+    if cfg.aux_bc_teacher in COLUMN_TEACHERS:
         from dmca.training.column_teacher import ColumnEndTeacher
 
-        teacher = ColumnEndTeacher("right" if cfg.aux_bc_teacher == "column_right" else "nearer")
+        teacher = ColumnEndTeacher(COLUMN_TEACHERS[cfg.aux_bc_teacher])
         teacher.reset(cfg.seed)
         return teacher
     if cfg.aux_bc_teacher == "bvc":
