@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 import torch
 
-from dmca.errors import UserError
 from dmca.training.column_teacher import ColumnEndTeacher
 from dmca.training.config import TrainConfig
 from dmca.training.skill_phase import skill_phase
@@ -60,17 +59,6 @@ def test_a_run_with_a_skill_phase_saves_it_and_ppo_starts_there(tmp_path):
     assert all(torch.equal(skill[k], last[k]) for k in skill)  # no PPO iteration: the run ends where it taught
     assert not all(torch.equal(skill[k], v) for k, v in start.state_dict().items())
     assert "skill phase round 1" in (run / "train.log").read_text()
-
-
-@pytest.mark.parametrize("text, message", [
-    ('teacher_steps = 10\n', "needs init_checkpoint"),
-    ('teacher_steps = 10\ninit_checkpoint = "x.pt"\nteacher_rounds = 0\n', "must be >= 1"),
-])
-def test_bad_skill_phase_settings_are_refused_in_one_line(tmp_path, text, message):
-    p = tmp_path / "c.toml"
-    p.write_text(text)
-    with pytest.raises(UserError, match=message):
-        TrainConfig.load(p)
 
 
 def test_the_right_and_left_hand_teachers_pick_one_end_per_side_wherever_the_robot_stands():

@@ -212,6 +212,8 @@ def test_shipped_configs_load(path):
     ("scene_gamma = { maze = 0.99 }\n", "scene_gamma key 'maze' is not a scenario"),
     ("scene_gamma = { swap = 1.0 }\n", "scene_gamma.swap must be a number in"),
     ('scene_gamma = { swap = "high" }\n', "scene_gamma.swap must be a number in"),
+    ("teacher_steps = 10\n", "teacher_steps must be >= 0 and needs init_checkpoint"),
+    ('teacher_steps = 10\ninit_checkpoint = "x.pt"\nteacher_rounds = 0\n', "teacher_hold_batches must be >= 1"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"
