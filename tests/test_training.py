@@ -214,6 +214,8 @@ def test_shipped_configs_load(path):
     ('scene_gamma = { swap = "high" }\n', "scene_gamma.swap must be a number in"),
     ("teacher_steps = 10\n", "teacher_steps must be >= 0 and needs init_checkpoint"),
     ('teacher_steps = 10\ninit_checkpoint = "x.pt"\nteacher_rounds = 0\n', "teacher_hold_batches must be >= 1"),
+    ('teacher_steps = 10\ninit_checkpoint = "x.pt"\ncurriculum = "stage35"\naux_bc_scenarios = ["maze"]\n',
+     "has none of"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"

@@ -213,6 +213,11 @@ class TrainConfig:
             raise UserError(f"config {p}: teacher_steps must be >= 0 and needs init_checkpoint (the policy it holds)")
         if cfg.teacher_steps > 0 and min(cfg.teacher_rounds, cfg.teacher_batches, cfg.teacher_hold_batches) < 1:
             raise UserError(f"config {p}: teacher_rounds, teacher_batches and teacher_hold_batches must be >= 1")
+        from dmca.training.curriculum import curriculum_entries
+
+        if cfg.teacher_steps > 0 and not curriculum_entries(cfg.curriculum, cfg.aux_bc_scenarios):
+            raise UserError(f"config {p}: the skill phase draws aux_bc_scenarios from the curriculum's entries, and "
+                            f"{cfg.curriculum!r} has none of {cfg.aux_bc_scenarios}; name a scenario it holds")
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.comm_goal and not cfg.communicate:

@@ -169,6 +169,11 @@ def _fixed(spec: str, rng: np.random.Generator, count: int) -> list[Scenario]:
     return [build(name, trial=int(rng.integers(1 << 30)), **kw) for _ in range(count)]
 
 
+def curriculum_entries(curriculum: str, scenarios: list[str]) -> list:
+    """The entries of table ``curriculum`` (a key of ``CURRICULA``) whose scenario is one of ``scenarios``."""
+    return [e for e in CURRICULA[curriculum] if e[0] in scenarios]
+
+
 def training_batch(iteration: int, count: int, seed: int, phase1_iters: int, max_agents: int,
                    fixed: str = "", curriculum: str = "mixed") -> list[Scenario]:
     """The episodes of one PPO iteration (``fixed``: only that scenario, see TrainConfig.train_scenario;

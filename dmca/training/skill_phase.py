@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from dmca.training.config import TrainConfig
-from dmca.training.curriculum import CURRICULA, _draw, training_batch
+from dmca.training.curriculum import _draw, curriculum_entries, training_batch
 from dmca.training.model import DMCANet
 from dmca.training.rollout import Samples, rollout
 
@@ -38,10 +38,10 @@ def _log_probs(net: DMCANet, s: Samples) -> torch.Tensor:
     return torch.log_softmax(logits, -1)
 
 
-@torch.no_grad()
-def _chunked_log_probs(net: DMCANet, s: Samples, chunk: int = 8192) -> torch.Tensor:
-    parts = [_log_probs(net, s.index(torch.arange(i, min(i + chunk, len(s))))) for i in range(0, len(s), chunk)]
-    return torch.cat(parts)
+def _action_log_probs(net: DMCANet, s: Samples) -> torch.Tensor:
+    from dmca.training.train import anchor_log_probs  # the anchor's chunked, gradient-free pass
+
+    return anchor_log_probs(net, s)[0]
 
 
 def _kl(ref: torch.Tensor, logp: torch.Tensor) -> torch.Tensor:
@@ -63,8 +63,8 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
     perm = torch.randperm(len(hold), generator=gen)
     n_check = min(HOLD_CHECK, len(hold) // 5)
     check, hold = hold.index(perm[:n_check]), hold.index(perm[n_check:])
-    ref_hold, ref_check = _chunked_log_probs(start, hold), _chunked_log_probs(start, check)
-    table = [e for e in CURRICULA[cfg.curriculum] if e[0] in cfg.aux_bc_scenarios]
+    ref_hold, ref_check = _action_log_probs(start, hold), _action_log_probs(start, check)
+    table = curriculum_entries(cfg.curriculum, cfg.aux_bc_scenarios)
     if not table:
         raise ValueError(f"no entry of curriculum {cfg.curriculum!r} is one of aux_bc_scenarios {cfg.aux_bc_scenarios}")
     opt = torch.optim.Adam(net.parameters(), lr=cfg.teacher_lr)
@@ -86,7 +86,7 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
         if len(fresh) == 0:
             raise ValueError(f"skill phase round {rnd}: the teacher labelled no rows of {cfg.aux_bc_scenarios}")
         with torch.no_grad():
-            before = float((_chunked_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
+            before = float((_action_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
         labelled.append(fresh)
         if rnd == 0:
             agree_start = before
@@ -101,8 +101,8 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
             torch.nn.utils.clip_grad_norm_(net.parameters(), cfg.max_grad_norm)
             opt.step()
         with torch.no_grad():
-            after = float((_chunked_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
-            drift = float(_kl(ref_check, _chunked_log_probs(net, check)))
+            after = float((_action_log_probs(net, fresh).argmax(-1) == fresh.bc_label).float().mean())
+            drift = float(_kl(ref_check, _action_log_probs(net, check)))
         stats = {"round": rnd, "labelled_rows": len(data), "new_rows": len(fresh), "agree_start": agree_start,
                  "agree_before": before, "agree_after": after, "hold_kl": drift}
         log(f"skill phase round {rnd}: {len(fresh)} new labelled rows ({len(data)} in all), the network followed "
