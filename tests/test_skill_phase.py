@@ -9,7 +9,8 @@ import torch
 from dmca.training.column_teacher import ColumnEndTeacher
 from dmca.training.config import TrainConfig
 from dmca.training.skill_phase import skill_phase
-from dmca.training.train import make_net, train
+from dmca.training.curriculum import curriculum_entries
+from dmca.training.train import make_net, make_teacher, train
 
 torch.set_num_threads(1)
 
@@ -59,6 +60,32 @@ def test_a_run_with_a_skill_phase_saves_it_and_ppo_starts_there(tmp_path):
     assert all(torch.equal(skill[k], last[k]) for k in skill)  # no PPO iteration: the run ends where it taught
     assert not all(torch.equal(skill[k], v) for k, v in start.state_dict().items())
     assert "skill phase round 1" in (run / "train.log").read_text()
+
+
+def test_a_policy_teacher_is_distilled_on_its_crowds_and_the_start_holds_the_smaller_ones(tmp_path):
+    start, path = _start(tmp_path)
+    torch.manual_seed(9)
+    other = make_net(TrainConfig(nav_layers=[32, 32], seed=9))
+    with torch.no_grad():  # a teacher that plainly differs from the start: a sharper action head of its own
+        other.policy_head.weight.mul_(4.0)
+    teacher_path = tmp_path / "teacher.pt"
+    torch.save({"model": other.state_dict()}, teacher_path)
+    cfg = _cfg(tmp_path, path, aux_bc_scenarios=["swap"], teacher_checkpoint=str(teacher_path),
+               teacher_min_agents=10, teacher_hold_coef=1.0)
+    net = make_net(cfg)
+    net.load_state_dict(start.state_dict())
+    st = skill_phase(net, cfg, make_teacher(cfg), torch.Generator().manual_seed(1), lambda msg: None)
+    assert st["teacher_kl_after"] < 0.7 * st["teacher_kl_before"], st
+    assert st["agree_after"] > st["agree_start"], st
+    assert st["hold_kl"] < st["teacher_kl_before"], st  # the small crowds stay nearer the start than the teacher
+
+
+def test_the_skill_phase_scenes_keep_only_the_agent_counts_asked_for():
+    entries = curriculum_entries("stage35", ["swap"], min_agents=10, max_agents=24)
+    assert entries and all(name == "swap" and ns and all(10 <= n <= 24 for n in ns) for name, ns, _, _ in entries)
+    every = curriculum_entries("stage35", ["swap", "random"])
+    assert {n for _, ns, _, _ in every for n in ns} > {n for _, ns, _, _ in entries for n in ns}
+    assert curriculum_entries("stage35", ["swap"], min_agents=31) == []
 
 
 def test_the_right_and_left_hand_teachers_pick_one_end_per_side_wherever_the_robot_stands():

@@ -216,6 +216,12 @@ def test_shipped_configs_load(path):
     ('teacher_steps = 10\ninit_checkpoint = "x.pt"\nteacher_rounds = 0\n', "teacher_hold_batches must be >= 1"),
     ('teacher_steps = 10\ninit_checkpoint = "x.pt"\ncurriculum = "stage35"\naux_bc_scenarios = ["maze"]\n',
      "has none of"),
+    ("teacher_min_agents = -1\n", "teacher_min_agents must be >= 0"),
+    ('teacher_steps = 10\ninit_checkpoint = "x.pt"\ncurriculum = "stage35"\naux_bc_scenarios = ["swap"]\n'
+     "teacher_min_agents = 31\n", "lower teacher_min_agents"),
+    ('teacher_checkpoint = "x.pt"\n', "teacher_checkpoint teaches in the skill phase only"),
+    ('teacher_steps = 10\ninit_checkpoint = "x.pt"\ncurriculum = "stage35"\naux_bc_scenarios = ["swap"]\n'
+     'teacher_checkpoint = "no-such.pt"\n', "'no-such.pt' is not a file"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"

@@ -130,6 +130,13 @@ class TrainConfig:
     """Adam learning rate of the skill phase."""
     teacher_hold_coef: float = 1.0
     """Weight of KL(starting policy || policy) on the held rows against the labelled rows' cross-entropy."""
+    teacher_checkpoint: str = ""
+    """A trained policy (.pt) as the skill phase's teacher instead of aux_bc_teacher ('': none): its action
+    distribution on every row of the phase's scenes is the target, by KL(teacher || policy). Distils what one
+    model does in those scenes into another that is held to its own start everywhere else."""
+    teacher_min_agents: int = 0
+    """The skill phase's scenes are the aux_bc_scenarios episodes with at least this many agents, >= 0 (0: all);
+    with teacher_checkpoint, the held rows are then only those of episodes with fewer agents."""
     # -- curriculum ------------------------------------------------------------------------------------
     phase1_iters: int = 60
     """Iterations with at most 4 agents (paper: simple scenarios first)."""
@@ -218,6 +225,21 @@ class TrainConfig:
         if cfg.teacher_steps > 0 and not curriculum_entries(cfg.curriculum, cfg.aux_bc_scenarios):
             raise UserError(f"config {p}: the skill phase draws aux_bc_scenarios from the curriculum's entries, and "
                             f"{cfg.curriculum!r} has none of {cfg.aux_bc_scenarios}; name a scenario it holds")
+        if cfg.teacher_min_agents < 0:
+            raise UserError(f"config {p}: teacher_min_agents must be >= 0 (0: every episode of aux_bc_scenarios), "
+                            f"got {cfg.teacher_min_agents}")
+        if cfg.teacher_steps > 0 and not curriculum_entries(cfg.curriculum, cfg.aux_bc_scenarios,
+                                                            cfg.teacher_min_agents, cfg.phase2_max_agents):
+            raise UserError(f"config {p}: no entry of {cfg.curriculum!r} for {cfg.aux_bc_scenarios} has between "
+                            f"teacher_min_agents ({cfg.teacher_min_agents}) and phase2_max_agents "
+                            f"({cfg.phase2_max_agents}) agents; lower teacher_min_agents")
+        if cfg.teacher_checkpoint:
+            if cfg.teacher_steps <= 0 or cfg.aux_bc_coef > 0:
+                raise UserError(f"config {p}: teacher_checkpoint teaches in the skill phase only: set teacher_steps "
+                                "> 0 and aux_bc_coef = 0")
+            if not Path(cfg.teacher_checkpoint).is_file():
+                raise UserError(f"config {p}: teacher_checkpoint {cfg.teacher_checkpoint!r} is not a file; give "
+                                "the path of a trainer's .pt checkpoint")
         if cfg.aux_bc_coef < 0:
             raise UserError(f"config {p}: aux_bc_coef must be >= 0, got {cfg.aux_bc_coef}")
         if cfg.comm_goal and not cfg.communicate:

@@ -169,9 +169,20 @@ def _fixed(spec: str, rng: np.random.Generator, count: int) -> list[Scenario]:
     return [build(name, trial=int(rng.integers(1 << 30)), **kw) for _ in range(count)]
 
 
-def curriculum_entries(curriculum: str, scenarios: list[str]) -> list:
-    """The entries of table ``curriculum`` (a key of ``CURRICULA``) whose scenario is one of ``scenarios``."""
-    return [e for e in CURRICULA[curriculum] if e[0] in scenarios]
+def curriculum_entries(curriculum: str, scenarios: list[str], min_agents: int = 0,
+                       max_agents: int | None = None) -> list:
+    """The entries of table ``curriculum`` (a key of ``CURRICULA``) whose scenario is one of ``scenarios``, each
+    keeping only its agent counts in [min_agents, max_agents] (an entry left with none is dropped; a count of None,
+    a scene without one, is kept only when min_agents is 0)."""
+    out = []
+    for name, ns, radii, w in CURRICULA[curriculum]:
+        if name not in scenarios:
+            continue
+        kept = tuple(n for n in ns if (min_agents == 0 if n is None else
+                                       min_agents <= n and (max_agents is None or n <= max_agents)))
+        if kept:
+            out.append((name, kept, radii, w))
+    return out
 
 
 def training_batch(iteration: int, count: int, seed: int, phase1_iters: int, max_agents: int,

@@ -74,9 +74,9 @@ def make_net(cfg: TrainConfig) -> DMCANet:
                              comm_goal=cfg.comm_goal))
 
 
-def init_state(cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """init_checkpoint's weights for this run's net (widened, function-preserving, for comm_goal)."""
-    state = torch.load(cfg.init_checkpoint, weights_only=False)["model"]
+def init_state(cfg: TrainConfig, path: str = "") -> dict[str, torch.Tensor]:
+    """init_checkpoint's weights (or ``path``'s) for this run's net (widened, function-preserving, for comm_goal)."""
+    state = torch.load(path or cfg.init_checkpoint, weights_only=False)["model"]
     return widen_for_comm_goal(state) if cfg.comm_goal else state
 
 
@@ -203,7 +203,12 @@ def ppo_update(net: DMCANet, opt: torch.optim.Optimizer, s: Samples, cfg: TrainC
 
 
 def make_teacher(cfg: TrainConfig):
-    """The planner that labels the auxiliary imitation (TrainConfig.aux_bc_teacher)."""
+    """The planner that labels the auxiliary imitation (TrainConfig.aux_bc_teacher), or the skill phase's
+    teacher policy (TrainConfig.teacher_checkpoint), a network of this run's shape with that checkpoint's weights."""
+    if cfg.teacher_checkpoint:
+        net = make_net(cfg)
+        net.load_state_dict(init_state(cfg, cfg.teacher_checkpoint))
+        return net.requires_grad_(False)
     if cfg.aux_bc_teacher in COLUMN_TEACHERS:
         from dmca.training.column_teacher import ColumnEndTeacher
 
