@@ -8,8 +8,8 @@ import torch
 
 from dmca.training.column_teacher import ColumnEndTeacher
 from dmca.training.config import TrainConfig
-from dmca.training.skill_phase import skill_phase
 from dmca.training.curriculum import curriculum_entries
+from dmca.training.skill_phase import skill_phase
 from dmca.training.train import make_net, make_teacher, train
 
 torch.set_num_threads(1)
