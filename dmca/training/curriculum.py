@@ -137,7 +137,9 @@ IMITATION = [
 ]
 
 
-def _draw(table, rng: np.random.Generator, count: int, max_agents: int | None = None) -> list[Scenario]:
+def draw_episodes(table, rng: np.random.Generator, count: int, max_agents: int | None = None) -> list[Scenario]:
+    """``count`` episodes drawn from ``table`` (entries of (name, agent counts, radii, weight)): an entry by weight,
+    then a count and a radius uniformly, a fresh trial each; draws above ``max_agents`` are drawn again."""
     w = np.array([t[3] for t in table], dtype=float)
     out = []
     while len(out) < count:
@@ -193,16 +195,16 @@ def training_batch(iteration: int, count: int, seed: int, phase1_iters: int, max
     if fixed:
         return _fixed(fixed, rng, count)
     if iteration < phase1_iters:
-        return _draw(PHASE1, rng, count)
+        return draw_episodes(PHASE1, rng, count)
     # Keep a quarter of small episodes so phase-1 skills are not forgotten.
     small = count // 4
-    return _draw(PHASE1, rng, small) + _draw(CURRICULA[curriculum], rng, count - small, max_agents)
+    return draw_episodes(PHASE1, rng, small) + draw_episodes(CURRICULA[curriculum], rng, count - small, max_agents)
 
 
 def imitation_batch(count: int, seed: int, fixed: str = "") -> list[Scenario]:
     """Episodes for the ORCA warm start."""
     rng = np.random.default_rng([seed, 2])
-    return _fixed(fixed, rng, count) if fixed else _draw(IMITATION, rng, count)
+    return _fixed(fixed, rng, count) if fixed else draw_episodes(IMITATION, rng, count)
 
 
 def validation_set() -> list[Scenario]:

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from dmca.training.config import TrainConfig
-from dmca.training.curriculum import _draw, curriculum_entries, training_batch
+from dmca.training.curriculum import curriculum_entries, draw_episodes, training_batch
 from dmca.training.model import DMCANet
 from dmca.training.rollout import Samples, rollout
 
@@ -90,7 +90,7 @@ def skill_phase(net: DMCANet, cfg: TrainConfig, teacher, gen: torch.Generator, l
         new = []
         for k in range(cfg.teacher_batches):
             rng = np.random.default_rng([seed, rnd, k, 2])
-            scen = _draw(table, rng, cfg.episodes_per_iter, cfg.phase2_max_agents)
+            scen = draw_episodes(table, rng, cfg.episodes_per_iter, cfg.phase2_max_agents)
             if policy_teacher:
                 s, _ = rollout(net, scen, cfg.train_max_steps, cfg.gamma, cfg.gae_lambda, cfg.lambda_comm, gen,
                                temperature=cfg.sample_temperature)
