@@ -47,6 +47,7 @@ import numpy as np
 
 from dmca.agent.observation import Observation
 from dmca.agent.policy import Policy, PolicyOutput
+from dmca.agent.safety import SAFETY_MODES, SafetyLayer, make_safety
 from dmca.errors import UserError
 
 log = logging.getLogger("dmca.agent")
@@ -63,6 +64,8 @@ class NodeConfig:
     policy: str = "dmca"
     model: str = "dmca"
     comm: str = "learned"
+    safety: str = "orca"
+    """The safety layer under the policy (``orca``, the default on a robot) or ``none``."""
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     profile: str = "local"
@@ -167,7 +170,7 @@ def observation_from_sense(s: Any, goal: tuple[float, float], v_pref: float, k_m
     )
 
 
-def _warm_up(policy: Policy, k_min: int) -> None:
+def _warm_up(policy: Policy, k_min: int, safety: SafetyLayer | None = None) -> None:
     """One decision on a made-up observation: JIT compilation and first-run costs happen before the token."""
     from dmca.protocol import Sense
 
@@ -192,9 +195,13 @@ def _warm_up(policy: Policy, k_min: int) -> None:
 
         feat = policy.features(obs)
         asked = policy.select_links(feat)
-        policy.decide(obs, feat, replies_array(feat.cand_ids, asked, {}), asked)
+        out = policy.decide(obs, feat, replies_array(feat.cand_ids, asked, {}), asked)
     else:
-        policy.act(obs, None)
+        out = policy.act(obs, None)
+    if safety is not None:
+        safety.apply(obs, out)
+        # and the paths of an override (the ORCA hand-over, the nearest action): a command into the obstacle
+        safety.apply(obs, PolicyOutput(speed=np.array([1.0]), dpsi=np.array([np.pi / 6])))
 
 
 # --- the node --------------------------------------------------------------------------------------------
@@ -218,13 +225,19 @@ class AgentNode:
         self.cfg = cfg
         self.id = int(cfg.id)
         self.policy, self.comm = make_policy(cfg)
+        try:
+            self.safety = make_safety(cfg.safety)
+        except ValueError as e:
+            raise UserError(str(e)) from None
+        self.safety_overrides = 0
+        self.safety_fallbacks = 0
         self.policy_name = cfg.policy
         self.model_name = str(getattr(self.policy, "model_name", "")) if cfg.policy == "dmca" else ""
         spec = getattr(self.policy, "spec", None)
         self.k_min = int(spec.k_obs) if spec is not None else 0
         self.two_stage = all(hasattr(self.policy, a) for a in ("features", "select_links", "decide"))
         self.broadcast = self.comm == "broadcast"
-        _warm_up(self.policy, self.k_min)
+        _warm_up(self.policy, self.k_min, self.safety)
         self.policy.reset(cfg.seed if cfg.policy == "dmca" else cfg.seed * 100_003 + cfg.id)
         self._cond = threading.Condition()
         self._latest: Any = None
@@ -330,6 +343,7 @@ class AgentNode:
             policy=self.policy_name,
             comm=self.comm,
             model=self.model_name,
+            safety=self.cfg.safety,
         )
 
     def _on_stats(self, query: Any) -> None:
@@ -391,6 +405,13 @@ class AgentNode:
                 t_q += r.wait_ms / 1e3
         else:
             out = self.policy.act(obs, None)
+        overridden = fallback = False
+        if self.safety is not None:
+            out = self.safety.apply(obs, out)
+            overridden = bool(out.overridden[0])  # type: ignore[index]
+            fallback = bool(out.fallback[0])  # type: ignore[index]
+            self.safety_overrides += overridden
+            self.safety_fallbacks += fallback
         t3 = time.perf_counter()
         links: list[int] = []
         if out.links is not None and out.link_ids is not None:
@@ -410,6 +431,8 @@ class AgentNode:
             bytes_received=bytes_received,
             compute_ms=max((t3 - t0 - t_q) * 1e3, 0.0),
             decision_ms=(t3 - t0) * 1e3,
+            safety_override=overridden,
+            safety_fallback=fallback,
         )
 
     # -- main loop ---------------------------------------------------------------------------------------
@@ -472,8 +495,8 @@ class AgentNode:
                 entities.append(session.declare_subscriber(self.keys.sense(self.id), self._on_sense))
             token = session.liveliness().declare_token(self.keys.alive(self.id))
             log.info(
-                "agent %d up: policy %s comm %s sensing %s%s (fleet %s)", self.id, self.policy_name,
-                self.comm, cfg.sensing, f" odom {cfg.odom}" if peers else "", cfg.fleet,
+                "agent %d up: policy %s comm %s safety %s sensing %s%s (fleet %s)", self.id, self.policy_name,
+                self.comm, cfg.safety, cfg.sensing, f" odom {cfg.odom}" if peers else "", cfg.fleet,
             )  # fmt: skip
             if peers:
                 self._loop_peers(stop, cmd_pub, state_pub)
@@ -685,6 +708,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="dmca", choices=POLICIES, help="navigation policy (default dmca)")
     p.add_argument("--model", default="dmca", help="model name in models/ or a card/graph path (policy dmca)")
     p.add_argument(
+        "--safety", default="orca", choices=SAFETY_MODES,
+        help="safety layer under the policy: orca (default: an unsafe command is replaced, ORCA as the last "
+        "resort; dmca/agent/safety.py) or none (the policy's command as it is)",
+    )  # fmt: skip
+    p.add_argument(
         "--comm",
         default="learned",
         help="link rule: learned | none | broadcast | distance:D (default learned)",
@@ -783,6 +811,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
         policy=args.policy,
         model=args.model,
         comm=args.comm,
+        safety=args.safety,
         connect=list(args.connect),
         listen=list(args.listen),
         profile=args.profile,

@@ -52,6 +52,10 @@ class PolicyOutput:
     """(A, C) int64 peer ids of the candidate slots (-1 empty)."""
     asked: np.ndarray | None = None
     """(A, C) bool: queries sent (links selected), before failures."""
+    overridden: np.ndarray | None = None
+    """(A,) bool: the safety layer replaced the policy's command (None: no layer ran)."""
+    fallback: np.ndarray | None = None
+    """(A,) bool: ... and no action of the 11 was safe, so it drove the ORCA velocity (None: no layer)."""
 
 
 class Policy(ABC):

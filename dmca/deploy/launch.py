@@ -30,6 +30,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
+from dmca.agent.safety import SAFETY_MODES
 from dmca.errors import UserError
 
 CHILD_ENV = {
@@ -232,9 +233,10 @@ def phase_args(n: int, stagger_ms: float) -> list[list[str]]:
 
 
 def agent_args(
-    policy: str, comm: str, model: str | None, query_timeout_ms: float, extra: Sequence[str] = ()
+    policy: str, comm: str, model: str | None, query_timeout_ms: float, extra: Sequence[str] = (),
+    safety: str = "orca",
 ) -> list[str]:
-    a = ["--policy", policy, "--comm", comm, "--query-timeout-ms", f"{query_timeout_ms:g}"]
+    a = ["--policy", policy, "--comm", comm, "--query-timeout-ms", f"{query_timeout_ms:g}", "--safety", safety]
     if model:
         a += ["--model", model]
     return a + list(extra)
@@ -259,6 +261,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="episode limit in steps")
     p.add_argument("--policy", default="dmca", choices=("dmca", "orca", "bvc", "straight"))
     p.add_argument("--comm", default="learned", help="learned | none | broadcast | distance:D")
+    p.add_argument(
+        "--safety", default="orca", choices=SAFETY_MODES,
+        help="safety layer under every robot's policy: orca (default) or none (dmca/agent/safety.py)",
+    )  # fmt: skip
     p.add_argument(
         "--model", default=None, help="model name or path (default: dmca if shipped, else untrained)"
     )
@@ -351,12 +357,12 @@ def run(args: argparse.Namespace) -> int:
         if args.max_steps is not None:
             wargs += ["--max-steps", str(args.max_steps)]
         print(
-            f"[launch] world on {fleet.world_endpoint}, {n} agents ({args.policy}/{args.comm}"
+            f"[launch] world on {fleet.world_endpoint}, {n} agents ({args.policy}/{args.comm}, safety {args.safety}"
             f"{', model ' + model if model else ''}); logs in {fleet.logs}",
             flush=True,
         )
         fleet.start_world(wargs, connect=args.connect)
-        aargs = agent_args(args.policy, args.comm, model, args.query_timeout_ms)
+        aargs = agent_args(args.policy, args.comm, model, args.query_timeout_ms, safety=args.safety)
         for i, extra in enumerate(phase_args(n, stagger)):
             fleet.start_agent(i, [*aargs, *extra], connect=args.connect)
         while True:
@@ -389,6 +395,10 @@ def run(args: argparse.Namespace) -> int:
             age = s["cmd_age_ms"]
             print(f"[launch] realtime: decisions staggered over {stagger:g} ms; command age at the world p50 "
                   f"{_ms(age['p50'])} p99 {_ms(age['p99'])}; {s['deadline_misses']} deadline misses")
+        sf = s.get("safety") or {}
+        if sf.get("mode") not in (None, "", "none"):
+            print(f"[launch] safety layer ({sf['mode']}): {sf['overrides']} of {sf['decisions']} decisions "
+                  f"overridden ({sf['overrides_per_1000']:.1f} per 1000), {sf['fallbacks']} by ORCA")
         print(f"[launch] {comm_cost_line(s)}")
         print(f"[launch] report: {out / 'comm_cost.md'}")
     elif rc == 0:

@@ -1,6 +1,6 @@
 """Policies by name, for ``dmca eval --policies`` (imported lazily: only the policies asked for load).
 
-Syntax: ``BASE[+RULE]``.
+Syntax: ``BASE[+RULE][+safe]``.
 
 * ``BASE``: ``orca``, ``bvc``, ``straight`` (model-based); ``dmca``, ``dmca-lc``, ``ga3c`` (the shipped ONNX
   models ``models/NAME``) or any other model name in ``models/``; or the path of a model (an
@@ -8,6 +8,8 @@ Syntax: ``BASE[+RULE]``.
 * ``RULE`` (learned policies only), the link rule: ``learned`` (default: the model's link selection),
   ``none`` (never link), ``broadcast`` (link every candidate), ``distance:D`` (link every candidate within
   D metres, D > 0). Examples: ``dmca+none``, ``dmca+broadcast``, ``dmca-lc+distance:6``.
+* ``+safe`` (any policy, last): the safety layer (:mod:`dmca.agent.safety`) under the policy, e.g.
+  ``dmca+safe``, ``dmca+none+safe``, ``ga3c+safe``. The paper's tables run without it.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import dmca
 from dmca.agent.policy import Policy
+from dmca.agent.safety import SafePolicy
 from dmca.errors import UserError
 
 MODEL_BASED: dict[str, tuple[str, str]] = {
@@ -29,6 +32,8 @@ MODEL_BASED: dict[str, tuple[str, str]] = {
 LEARNED = ("dmca", "dmca-lc", "ga3c")
 ONNX_POLICY = ("dmca.agent.onnx_policy", "OnnxDmcaPolicy")
 LINK_RULES = ("learned", "none", "broadcast", "distance:D")
+SAFE_SUFFIX = "safe"
+"""``BASE+safe``: the policy with the safety layer under it."""
 MODELS_DIR = Path(dmca.__file__).resolve().parents[1] / "models"
 """The repository's shipped models (``NAME.json`` cards); any name found there is a learned policy."""
 
@@ -43,6 +48,8 @@ class PolicySpec:
     """A model-based name, a learned model name, or a model path."""
     link_rule: str | None
     """None: the policy's default."""
+    safety: bool = False
+    """The safety layer runs under the policy (``+safe``)."""
 
     @property
     def learned(self) -> bool:
@@ -61,7 +68,8 @@ def _parse_rule(rule: str, label: str) -> str:
             return f"distance:{d:g}"
         raise UserError(f"policy {label!r}: distance link rule needs a positive number of metres, e.g. "
                         "dmca+distance:6")
-    raise UserError(f"policy {label!r}: unknown link rule {rule!r}; choose one of: {', '.join(LINK_RULES)}")
+    raise UserError(f"policy {label!r}: unknown link rule {rule!r}; choose one of: {', '.join(LINK_RULES)} "
+                    f"(and +{SAFE_SUFFIX} last for the safety layer)")
 
 
 def parse_policy(text: str) -> PolicySpec:
@@ -69,24 +77,26 @@ def parse_policy(text: str) -> PolicySpec:
     label = text.strip()
     if not label:
         raise UserError("empty policy name; choose from: " + ", ".join([*MODEL_BASED, *LEARNED]))
-    base, rule = label, None
-    if "+" in label:
-        head, tail = label.rsplit("+", 1)
+    base, rule, safety = label, None, False
+    if base.endswith(f"+{SAFE_SUFFIX}"):
+        base, safety = base[: -len(SAFE_SUFFIX) - 1], True
+    if "+" in base:
+        head, tail = base.rsplit("+", 1)
         base, rule = head, _parse_rule(tail, label)
     if base in MODEL_BASED:
         if rule is not None:
             raise UserError(f"policy {label!r}: {base} does not communicate, so it takes no link rule; "
                             f"link rules apply to {', '.join(LEARNED)} or a model path")
-        return PolicySpec(label, base, None)
+        return PolicySpec(label, base, None, safety)
     if base in LEARNED:
-        return PolicySpec(label, base, rule)
+        return PolicySpec(label, base, rule, safety)
     if (MODELS_DIR / f"{base}.json").is_file():
-        return PolicySpec(label, base, rule)
+        return PolicySpec(label, base, rule, safety)
     p = Path(base)
     if p.suffix in (".onnx", ".json") or p.is_dir() or p.exists():
         if not p.exists():
             raise UserError(f"policy {label!r}: model {base} does not exist")
-        return PolicySpec(label, base, rule)
+        return PolicySpec(label, base, rule, safety)
     raise UserError(f"unknown policy {base!r}; choose from: {', '.join([*MODEL_BASED, *LEARNED])} "
                     "(optionally +none, +broadcast, +distance:D), or a model path")
 
@@ -114,9 +124,14 @@ def _load(module: str, cls: str, label: str) -> type:
 
 
 def make_policy(spec: PolicySpec | str) -> Policy:
-    """Instantiate a policy from its spec (or spec text)."""
+    """Instantiate a policy from its spec (or spec text); ``+safe`` wraps it in the safety layer."""
     if isinstance(spec, str):
         spec = parse_policy(spec)
+    policy = _make_bare(spec)
+    return SafePolicy(policy) if spec.safety else policy
+
+
+def _make_bare(spec: PolicySpec) -> Policy:
     if not spec.learned:
         return _load(*MODEL_BASED[spec.base], spec.label)()
     cls = _load(*ONNX_POLICY, spec.label)
@@ -130,4 +145,4 @@ def make_policy(spec: PolicySpec | str) -> Policy:
 
 
 __all__ = ["PolicySpec", "parse_policy", "parse_policies", "make_policy", "MODEL_BASED", "LEARNED",
-           "LINK_RULES"]
+           "LINK_RULES", "SAFE_SUFFIX"]

@@ -73,6 +73,8 @@ DETAIL_COLUMNS = (
     ("makespan", "makespan", _num),
     ("path_length", "path (m)", lambda x: _num(x, "{:.2f}")),
     ("links_per_agent", "links/agent", _num),
+    ("overrides_per_1000", "overrides/1000", _num),
+    ("fallbacks_per_1000", "ORCA fallbacks/1000", _num),
     ("wall_s", "wall (s)", _num),
 )
 
@@ -96,7 +98,8 @@ def results_markdown(rows: list[Row], title: str = "Evaluation results", command
         "mean over the trials in which every agent arrived of the step the last agent arrived (NR: no such "
         "trial). SR: success rate (fraction of agents at their goal without collision). Stuck: moved less "
         "than 0.1 m in the last 5 s; timeout: still moving at the step limit. Definitions: "
-        "`dmca/sim_world/metrics.py`.",
+        "`dmca/sim_world/metrics.py`. Overrides/1000: decisions per thousand that the safety layer "
+        "(`+safe`, `dmca/agent/safety.py`) replaced, and of those the ORCA fallbacks; - without the layer.",
         "",
     ]
     for scen, rad, grp in groups(rows):

@@ -58,7 +58,7 @@ __all__ = [
     "MSGPACK_ENCODING",
 ]
 
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 MSGPACK_ENCODING = "application/msgpack"  # for zenoh.Encoding(...)
 
 # --- limits ----------------------------------------------------------------------------------------------
@@ -523,7 +523,9 @@ class Cmd(Message):
     ``links``: the links made for this decision: ids of the peers asked *and* answered (whose hidden state
     reached the policy; in broadcast mode, whose broadcast of the tick was used), unique, not ``id``.
     Counters and bytes are for this decision only (the world sums them); ``compute_ms`` is policy time,
-    ``decision_ms`` the whole decision (features, queries, policy).
+    ``decision_ms`` the whole decision (features, queries, policy). ``safety_override``: the robot's safety
+    layer replaced the policy's command (``action``/``speed``/``dpsi`` are what it drives);
+    ``safety_fallback``: and ORCA's command drove it.
     """
 
     id: int
@@ -539,12 +541,15 @@ class Cmd(Message):
     bytes_received: int = 0
     compute_ms: float = 0.0
     decision_ms: float = 0.0
+    safety_override: bool = False
+    safety_fallback: bool = False
 
     TAG: ClassVar[str] = "cmd"
     WIRE: ClassVar[dict[str, str]] = {
         "id": "int", "tick": "int", "action": "int", "speed": "float", "dpsi": "float", "links": "ints",
         "queries_sent": "int", "replies_received": "int", "queries_failed": "int", "bytes_sent": "int",
-        "bytes_received": "int", "compute_ms": "float", "decision_ms": "float",
+        "bytes_received": "int", "compute_ms": "float", "decision_ms": "float", "safety_override": "bool",
+        "safety_fallback": "bool",
     }  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -564,6 +569,10 @@ class Cmd(Message):
             self._set(name, _int(k, name, getattr(self, name), 0, MAX_COUNT))
         self._set("compute_ms", _float(k, "compute_ms", self.compute_ms, 0.0, MAX_MS))
         self._set("decision_ms", _float(k, "decision_ms", self.decision_ms, 0.0, MAX_MS))
+        self._set("safety_override", _bool(k, "safety_override", self.safety_override))
+        self._set("safety_fallback", _bool(k, "safety_fallback", self.safety_fallback))
+        if self.safety_fallback and not self.safety_override:
+            raise _err(k, "safety_fallback", "a fallback is an override: safety_override must be true too")
 
 
 def _str(kind: str, name: str, x: object, max_len: int) -> str:
@@ -625,7 +634,7 @@ class Stats(Message):
     candidates whose broadcast of the tick did not arrive in time). ``sensing``: ``world`` (sense from a
     world process) or ``peers`` (built from the other robots' :class:`State`); ``sensed``: the robots in its
     last sense; ``states_*``: peer sensing (states published, received, expired as stale). ``dropped``: bad
-    messages dropped, per kind. ``policy`` / ``comm`` / ``model``: what it runs.
+    messages dropped, per kind. ``policy`` / ``comm`` / ``model`` / ``safety``: what it runs.
     """
 
     id: int
@@ -650,12 +659,13 @@ class Stats(Message):
     policy: str = ""
     comm: str = ""
     model: str = ""
+    safety: str = ""
 
     TAG: ClassVar[str] = "stats"
     WIRE: ClassVar[dict[str, str]] = {
         "id": "int", "has_mission": "bool", "peers": "ints", **{c: "int" for c in _STATS_COUNTERS},
         "sensing": "str", "sensed": "ints", "dropped": "counts", "policy": "str", "comm": "str",
-        "model": "str",
+        "model": "str", "safety": "str",
     }  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -683,7 +693,7 @@ class Stats(Message):
                 raise _err(k, "dropped", what)
             out[str(a)] = _int(k, "dropped", b, 0, MAX_COUNT)
         self._set("dropped", out)
-        for name in ("policy", "comm", "model"):
+        for name in ("policy", "comm", "model", "safety"):
             self._set(name, _str(k, name, getattr(self, name), MAX_STR))
 
     __hash__ = None  # type: ignore[assignment]

@@ -83,6 +83,8 @@ class Accounting:
         self.tele: dict[str, np.ndarray] = {name: z() for name in TELEMETRY}
         self.links = z()
         self.decisions = z()
+        self.safety_overrides = z()
+        self.safety_fallbacks = z()
         self.deadline_misses = z()
         self.bcast_msgs_all = z()
         self.bcast_bytes_all = z()
@@ -106,6 +108,8 @@ class Accounting:
             self.tele[name][i] += getattr(cmd, name)
         self.links[i] += len(cmd.links)
         self.decisions[i] += 1
+        self.safety_overrides[i] += int(cmd.safety_override)
+        self.safety_fallbacks[i] += int(cmd.safety_fallback)
         self.decision_ms.append(cmd.decision_ms)
         self.compute_ms.append(cmd.compute_ms)
         return True
@@ -209,6 +213,18 @@ class Accounting:
             "note": "served counts of lost agents are their last report" if lost else "",
         }
 
+    def safety_summary(self) -> dict[str, float | int]:
+        """Safety-layer overrides and ORCA fallbacks of the whole run: totals and per 1000 decisions."""
+        dec = int(self.decisions.sum())
+        ov, fb = int(self.safety_overrides.sum()), int(self.safety_fallbacks.sum())
+        return {
+            "decisions": dec,
+            "overrides": ov,
+            "fallbacks": fb,
+            "overrides_per_1000": 1000.0 * ov / dec if dec else 0.0,
+            "fallbacks_per_1000": 1000.0 * fb / dec if dec else 0.0,
+        }
+
     def decision_summary(self) -> dict[str, float | None]:
         return latency_summary(self.decision_ms)
 
@@ -227,6 +243,10 @@ class Accounting:
             row["bcast_sent"] = st.bcast_sent if st else 0
             row["bcast_received"] = st.bcast_received if st else 0
             row["deadline_misses"] = int(self.deadline_misses[i])
+            row["safety_overrides"] = int(self.safety_overrides[i])
+            row["safety_fallbacks"] = int(self.safety_fallbacks[i])
+            d = int(self.decisions[i])
+            row["safety_overrides_per_1000"] = 1000.0 * int(self.safety_overrides[i]) / d if d else 0.0
             b = {"all": {"messages": int(self.bcast_msgs_all[i]), "bytes": int(self.bcast_bytes_all[i])}}
             for r in self.radii:
                 b[radius_label(r)] = {

@@ -45,6 +45,12 @@ class EpisodeRecord:
     """Steps taken (T)."""
     min_gap: np.ndarray
     """(N,) smallest surface gap to any neighbour over the episode, metres."""
+    n_decisions: np.ndarray | None = None
+    """(N,) decisions the agent took (steps it was active)."""
+    n_overrides: np.ndarray | None = None
+    """(N,) decisions the safety layer overrode; None when no layer ran."""
+    n_fallbacks: np.ndarray | None = None
+    """(N,) overrides that fell back to ORCA (no safe action of the 11); None when no layer ran."""
 
     @property
     def n_agents(self) -> int:
@@ -98,6 +104,9 @@ class BatchedEngine:
         self.n_links = np.zeros((B, N), dtype=np.int64)
         self.n_asked = np.zeros((B, N), dtype=np.int64)
         self.min_gap = np.full((B, N), np.inf)
+        self.n_decisions = np.zeros((B, N), dtype=np.int64)
+        self.n_overrides: np.ndarray | None = None
+        self.n_fallbacks: np.ndarray | None = None
         self._traj_pos = [self.pos.copy()] if record else []
         self._traj_heading = [self.heading.copy()] if record else []
         self._links: list[np.ndarray] = []
@@ -163,11 +172,11 @@ class BatchedEngine:
             rows = rows[keep]
             speed = np.broadcast_to(speed, keep.shape)[keep]
             dpsi = np.broadcast_to(dpsi, keep.shape)[keep]
-            if out is not None and out.links is not None:
+            if out is not None:
+                sub = lambda x: None if x is None else x[keep]  # noqa: E731
                 out = PolicyOutput(
-                    speed=speed, dpsi=dpsi, links=out.links[keep],
-                    link_ids=None if out.link_ids is None else out.link_ids[keep],
-                    asked=None if out.asked is None else out.asked[keep],
+                    speed=speed, dpsi=dpsi, links=sub(out.links), link_ids=sub(out.link_ids),
+                    asked=sub(out.asked), overridden=sub(out.overridden), fallback=sub(out.fallback),
                 )
         sp = np.zeros(B * N)
         dp = np.zeros(B * N)
@@ -176,6 +185,16 @@ class BatchedEngine:
         moving = np.zeros(B * N, dtype=bool)
         moving[rows] = True
         moving = moving.reshape(B, N)
+        self.n_decisions += moving
+        if out is not None and out.overridden is not None:
+            if self.n_overrides is None:
+                self.n_overrides = np.zeros((B, N), dtype=np.int64)
+                self.n_fallbacks = np.zeros((B, N), dtype=np.int64)
+            for counts, flags in ((self.n_overrides, out.overridden), (self.n_fallbacks, out.fallback)):
+                if flags is not None:
+                    c = np.zeros(B * N, dtype=np.int64)
+                    c[rows] = np.asarray(flags, dtype=bool)
+                    counts += c.reshape(B, N)
         new_pos, new_heading, new_vel = unicycle_step(
             self.pos, self.heading, sp.reshape(B, N), dp.reshape(B, N)
         )
@@ -250,6 +269,9 @@ class BatchedEngine:
                     n_asked=self.n_asked[b, :n].copy(),
                     steps=T,
                     min_gap=self.min_gap[b, :n].copy(),
+                    n_decisions=self.n_decisions[b, :n].copy(),
+                    n_overrides=None if self.n_overrides is None else self.n_overrides[b, :n].copy(),
+                    n_fallbacks=None if self.n_fallbacks is None else self.n_fallbacks[b, :n].copy(),
                 )
             )
         return out

@@ -95,6 +95,12 @@ class TrialMetrics:
     """(N,) links made."""
     broadcast_links: np.ndarray
     """(N,) links a broadcast to all other agents would have made (active steps x (N - 1))."""
+    decisions: np.ndarray | None = None
+    """(N,) decisions taken (None for records that do not count them)."""
+    overrides: np.ndarray | None = None
+    """(N,) decisions the safety layer overrode; None when no layer ran."""
+    fallbacks: np.ndarray | None = None
+    """(N,) overrides that fell back to ORCA; None when no layer ran."""
 
     @property
     def all_arrived(self) -> bool:
@@ -121,6 +127,9 @@ def trial_metrics(rec: EpisodeRecord, stuck_steps: int = STUCK_STEPS,
         path_length=path_lengths(rec),
         links=np.asarray(rec.n_links, dtype=np.float64),
         broadcast_links=active_steps(rec).astype(np.float64) * max(n - 1, 0),
+        decisions=rec.n_decisions,
+        overrides=rec.n_overrides,
+        fallbacks=rec.n_fallbacks,
     )
 
 
@@ -146,6 +155,10 @@ class AggregateMetrics:
     broadcast_links_per_agent: float
     links_vs_broadcast: float | None
     """links_per_agent / broadcast_links_per_agent (None when broadcast would be 0)."""
+    overrides_per_1000: float | None = None
+    """Safety-layer overrides per 1000 decisions, all agents of all trials (None when no layer ran)."""
+    fallbacks_per_1000: float | None = None
+    """Of those, the ORCA fallbacks per 1000 decisions (None when no layer ran)."""
 
     def as_dict(self) -> dict[str, float | int | None]:
         return asdict(self)
@@ -166,6 +179,12 @@ def aggregate(trials: list[TrialMetrics]) -> AggregateMetrics:
     links = _mean(np.concatenate([t.links for t in trials]))
     bcast = _mean(np.concatenate([t.broadcast_links for t in trials]))
     sizes = {t.n_agents for t in trials}
+    per_1000: dict[str, float | None] = {"overrides": None, "fallbacks": None}
+    if all(t.overrides is not None and t.decisions is not None for t in trials):
+        dec = float(sum(int(t.decisions.sum()) for t in trials))
+        for name in per_1000:
+            n_x = float(sum(int(getattr(t, name).sum()) for t in trials))
+            per_1000[name] = 1000.0 * n_x / dec if dec > 0 else 0.0
     return AggregateMetrics(
         trials=len(trials),
         n_agents=sizes.pop() if len(sizes) == 1 else -1,
@@ -181,6 +200,8 @@ def aggregate(trials: list[TrialMetrics]) -> AggregateMetrics:
         links_per_agent=links,
         broadcast_links_per_agent=bcast,
         links_vs_broadcast=links / bcast if bcast > 0 else None,
+        overrides_per_1000=per_1000["overrides"],
+        fallbacks_per_1000=per_1000["fallbacks"],
     )
 
 

@@ -425,6 +425,7 @@ class WorldNode:
             "policy": first.policy if first else self.args.policy,
             "comm": first.comm if first else self.args.comm,
             "model": first.model if first else self.args.model,
+            "safety": {"mode": first.safety if first else "", **self.acc.safety_summary()},
             "mode": self.args.mode,
             "rate_hz": self.args.rate if self.args.mode == "realtime" else None,
             "fleet": self.args.fleet,

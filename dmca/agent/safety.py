@@ -1,0 +1,323 @@
+"""The safety layer under every policy on a robot (DESIGN §5b).
+
+A learned policy is not deployed bare: this layer sits between any policy and the wheels. It reads only
+the robot's own sensing (the :class:`~dmca.agent.observation.Observation` the policy saw: neighbours'
+positions, velocities and radii, static obstacles) and the proposed command, so it needs no network message
+and holds when peers do not answer. Per robot:
+
+1. **Keep** the proposed command when it is collision-free over the horizon: the robot holds the velocity
+   the command gives (its new heading, its speed) until the horizon ends or it would reach its goal (where
+   the world stops it), every sensed neighbour keeps its sensed velocity, and no centre distance may fall
+   below ``r_i + r_j + margin``. A neighbour already closer than that may not come any closer.
+2. Else **hand over to ORCA** (our ORCA, without its random perturbation, so the layer stays deterministic;
+   its velocity converted by the unicycle rule) when ORCA's command passes the same check.
+3. Else the **nearest safe action** of the 11 (DESIGN §2), nearest by ``|Δ heading change| / (π/12) +
+   speed_weight · |Δ speed| / (v_pref / 2)`` (one step of the action grid costs 1), ties to the smaller
+   speed change (turn rather than brake: braking in front of a static obstacle leaves a robot stuck there),
+   then the smaller turn, then the right-hand turn (two robots meeting head-on both keep right).
+4. Else (nothing passes) ORCA's command all the same: it is reciprocal, so it resolves what a
+   constant-velocity check cannot.
+
+``prefer = "nearest"`` swaps steps 2 and 3 (the nearest action first). Measured on held-out mixed-fleet
+scenes (5 draws each, validation seeds; docs/results/safety.md): with the nearest action first, robots
+that the policy keeps steering at a large obstacle are deflected step after step and many time out
+(success 0.82-0.86 where ORCA has 0.97); handing over to ORCA first brought them home (0.97), at equal
+overrides and no collision.
+
+This is the hybrid of Fan, Long et al. (IJRR 2020, arXiv 1808.03841: hand over to a safe policy near
+danger) in the form of a shield (MAMPS, arXiv 1910.12639: keep the learned action whenever it is still
+safe). It is vectorised over a batch of robots (one compiled loop, no Python per robot), deterministic, and
+the same function runs in the in-process engine (:class:`SafePolicy`) and in the agent node.
+
+Parameter facade (RVO2 style; SI units):
+
+* ``horizon`` (s, in (0, 10], default 2): how far ahead the proposed command must stay clear.
+* ``margin`` (m, in [0, 1], default 0.05): clearance kept beyond the sum of the radii.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+from numba import njit
+
+from dmca.agent.observation import Observation
+from dmca.agent.orca import OrcaPolicy
+from dmca.agent.policy import IntentLookup, Policy, PolicyOutput
+from dmca.sim_world.dynamics import ACTIONS, DT, GOAL_TOLERANCE, velocity_to_command
+
+SAFETY_MODES = ("none", "orca")
+"""``--safety`` choices: no layer, or the layer with its ORCA fallback."""
+
+KEPT, ORCA, NONE_SAFE = -1, -2, -3
+"""How a command was chosen: the proposal kept; ORCA's command (it passed the check); ORCA's command though
+nothing passed; 0..10 is the index of the action chosen instead."""
+PREFER = ("orca", "nearest")
+"""What replaces an unsafe proposal first: ORCA's command (if it passes the check), or the nearest action."""
+
+_ACTION_FRAC = np.ascontiguousarray(ACTIONS[:, 0])
+_ACTION_DPSI = np.ascontiguousarray(ACTIONS[:, 1])
+_HEADING_STEP = math.pi / 12.0
+"""One step of the action grid in heading change (rad)."""
+_SPEED_STEP = 0.5
+"""One step of the action grid in speed, as a fraction of v_pref."""
+
+
+@dataclass(frozen=True)
+class SafetySpec:
+    """The layer's parameters (see the module docstring for units and ranges)."""
+
+    horizon: float = 2.0
+    """s, in (0, 10]: the proposed command must stay collision-free this long."""
+    margin: float = 0.05
+    """m, in [0, 1]: clearance kept beyond ``r_i + r_j``."""
+    speed_weight: float = 1.0
+    """in [0.1, 10]: cost of one speed step (v_pref / 2) against one heading step (π/12) when ranking."""
+    prefer: str = "orca"
+    """``orca``: an unsafe proposal is replaced by ORCA's command when that passes the check, else by the
+    nearest safe action; ``nearest``: the nearest safe action first, ORCA only when none is safe."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.horizon) and 0.0 < self.horizon <= 10.0):
+            raise ValueError(f"safety horizon must be in (0, 10] s, got {self.horizon}")
+        if not (math.isfinite(self.margin) and 0.0 <= self.margin <= 1.0):
+            raise ValueError(f"safety margin must be in [0, 1] m, got {self.margin}")
+        if not (math.isfinite(self.speed_weight) and 0.1 <= self.speed_weight <= 10.0):
+            raise ValueError(f"safety speed_weight must be in [0.1, 10], got {self.speed_weight}")
+        if self.prefer not in PREFER:
+            raise ValueError(f"safety prefer must be one of {', '.join(PREFER)}, got {self.prefer!r}")
+
+
+@njit(cache=True, inline="always")
+def _segment_min2(px: float, py: float, wx: float, wy: float, length: float) -> float:
+    """Smallest |p + w t|^2 over t in [0, length]."""
+    ww = wx * wx + wy * wy
+    t = 0.0
+    if ww > 1e-18:
+        t = -(px * wx + py * wy) / ww
+        if t < 0.0:
+            t = 0.0
+        elif t > length:
+            t = length
+    qx = px + wx * t
+    qy = py + wy * t
+    return qx * qx + qy * qy
+
+
+@njit(cache=True)
+def _is_safe(
+    i: int, speed: float, dpsi: float, pos: np.ndarray, heading: np.ndarray, radius: np.ndarray,
+    goal: np.ndarray, nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray,
+    horizon: float, margin: float, dt: float, tol: float,
+) -> bool:  # fmt: skip
+    psi = heading[i] + dpsi
+    c = math.cos(psi)
+    s = math.sin(psi)
+    vx = speed * c
+    vy = speed * s
+    # The robot moves until the horizon, or until the step at which it would be inside its goal disk
+    # (the world stops it there); after that it stands still.
+    t_move = horizon
+    if speed <= 1e-9:
+        t_move = 0.0
+    else:
+        gx = goal[i, 0] - pos[i, 0]
+        gy = goal[i, 1] - pos[i, 1]
+        along = gx * c + gy * s
+        lat2 = gx * gx + gy * gy - along * along
+        if along > 0.0 and lat2 <= tol * tol:
+            t_in = (along - math.sqrt(tol * tol - lat2)) / speed
+            steps = math.ceil(t_in / dt - 1e-9)
+            if steps < 1:
+                steps = 1
+            if steps * dt < t_move:
+                t_move = steps * dt
+    for k in range(nb_pos.shape[1]):
+        if not nb_mask[i, k]:
+            continue
+        px = nb_pos[i, k, 0] - pos[i, 0]
+        py = nb_pos[i, k, 1] - pos[i, 1]
+        need = radius[i] + nb_radius[i, k] + margin
+        d0 = math.sqrt(px * px + py * py)
+        if d0 < need:
+            need = d0 - 1e-9  # already inside the margin: it may not get any closer
+        need2 = need * need if need > 0.0 else 0.0
+        ux = nb_vel[i, k, 0]
+        uy = nb_vel[i, k, 1]
+        wx = ux - vx
+        wy = uy - vy
+        if _segment_min2(px, py, wx, wy, t_move) < need2:
+            return False
+        if t_move < horizon and (ux != 0.0 or uy != 0.0):
+            if _segment_min2(px + wx * t_move, py + wy * t_move, ux, uy, horizon - t_move) < need2:
+                return False
+    return True
+
+
+@njit(cache=True)
+def _check_kernel(
+    pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, goal: np.ndarray, nb_pos: np.ndarray,
+    nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, speed: np.ndarray, dpsi: np.ndarray,
+    horizon: float, margin: float, dt: float, tol: float, safe: np.ndarray,
+) -> None:  # fmt: skip
+    for i in range(pos.shape[0]):
+        safe[i] = _is_safe(i, speed[i], dpsi[i], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius, nb_mask,
+                           horizon, margin, dt, tol)
+
+
+@njit(cache=True)
+def _nearest_kernel(
+    pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, v_pref: np.ndarray, goal: np.ndarray,
+    nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray,
+    speed: np.ndarray, dpsi: np.ndarray, frac: np.ndarray, turn: np.ndarray,
+    horizon: float, margin: float, speed_weight: float, dt: float, tol: float, choice: np.ndarray,
+) -> None:  # fmt: skip
+    n_act = frac.shape[0]
+    key = np.empty(n_act)
+    order = np.empty(n_act, dtype=np.int64)
+    for i in range(pos.shape[0]):
+        vp = v_pref[i] if v_pref[i] > 1e-9 else 1e-9
+        for a in range(n_act):
+            dh = abs(turn[a] - dpsi[i])
+            ds = abs(frac[a] * vp - speed[i])
+            # The tie-breaks (the smaller speed change, then the smaller turn, then the right-hand turn: lower
+            # index) are folded into the key at scales far below one grid step.
+            key[a] = dh / _HEADING_STEP + speed_weight * ds / (_SPEED_STEP * vp) + 1e-6 * ds + 1e-9 * dh + 1e-12 * a
+            order[a] = a
+        for a in range(1, n_act):  # insertion sort of 11 keys
+            j = a
+            while j > 0 and key[order[j - 1]] > key[order[j]]:
+                t = order[j - 1]
+                order[j - 1] = order[j]
+                order[j] = t
+                j -= 1
+        choice[i] = NONE_SAFE
+        for r in range(n_act):
+            a = order[r]
+            if _is_safe(i, frac[a] * vp, turn[a], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius,
+                        nb_mask, horizon, margin, dt, tol):
+                choice[i] = a
+                break
+
+
+def _f64(x: np.ndarray) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=np.float64)
+
+
+class SafetyLayer:
+    """The layer: :meth:`choose` decides per robot, :meth:`apply` turns a policy's output into a safe one."""
+
+    def __init__(self, spec: SafetySpec | None = None, dt: float = DT) -> None:
+        self.spec = spec or SafetySpec()
+        self.dt = float(dt)
+        # No perturbation: the fallback must be a pure function of the observation (the agent node and the
+        # engine then agree bit for bit, whatever the batch).
+        self.orca = OrcaPolicy(perturb=0.0, dt=self.dt)
+
+    def is_safe(self, obs: Observation, speed: np.ndarray, dpsi: np.ndarray) -> np.ndarray:
+        """(A,) bool: the command (one per robot) stays clear of every sensed neighbour over the horizon."""
+        n = obs.n
+        safe = np.empty(n, dtype=np.bool_)
+        if n:
+            _check_kernel(
+                _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.goal), _f64(obs.nb_pos),
+                _f64(obs.nb_vel), _f64(obs.nb_radius), np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
+                _f64(np.broadcast_to(speed, (n,))), _f64(np.broadcast_to(dpsi, (n,))),
+                self.spec.horizon, self.spec.margin, self.dt, GOAL_TOLERANCE, safe,
+            )  # fmt: skip
+        return safe
+
+    def nearest_safe_action(self, obs: Observation, speed: np.ndarray, dpsi: np.ndarray) -> np.ndarray:
+        """(A,) int64: the safe action of the 11 nearest to the command, ``NONE_SAFE`` where none is."""
+        n = obs.n
+        choice = np.empty(n, dtype=np.int64)
+        if n:
+            _nearest_kernel(
+                _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.v_pref), _f64(obs.goal),
+                _f64(obs.nb_pos), _f64(obs.nb_vel), _f64(obs.nb_radius),
+                np.ascontiguousarray(obs.nb_mask, dtype=np.bool_), _f64(np.broadcast_to(speed, (n,))),
+                _f64(np.broadcast_to(dpsi, (n,))), _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon,
+                self.spec.margin, self.spec.speed_weight, self.dt, GOAL_TOLERANCE, choice,
+            )  # fmt: skip
+        return choice
+
+    def orca_command(self, obs: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """(speed, dpsi) of ORCA's velocity by the unicycle rule, (A,) each."""
+        return velocity_to_command(self.orca.velocities(obs), obs.heading, obs.v_pref)
+
+    def choose(self, obs: Observation, speed: np.ndarray, dpsi: np.ndarray) -> tuple[np.ndarray, np.ndarray,
+                                                                                   np.ndarray]:
+        """Per robot ``(speed, dpsi, how)``: the command to drive and how it was chosen (``how``: ``KEPT``,
+        ``ORCA``, ``NONE_SAFE`` (ORCA, though it fails the check too) or the index of the action chosen)."""
+        n = obs.n
+        speed = _f64(np.broadcast_to(speed, (n,))).copy()
+        dpsi = _f64(np.broadcast_to(dpsi, (n,))).copy()
+        how = np.full(n, KEPT, dtype=np.int64)
+        bad = np.flatnonzero(~self.is_safe(obs, speed, dpsi))
+        if bad.size == 0:
+            return speed, dpsi, how
+        sub = obs.take(bad)
+        o_speed, o_dpsi = self.orca_command(sub)
+        pick = np.full(bad.size, NONE_SAFE, dtype=np.int64)
+        if self.spec.prefer == "orca":
+            pick[self.is_safe(sub, o_speed, o_dpsi)] = ORCA
+        rest = pick == NONE_SAFE
+        if rest.any():
+            pick[rest] = self.nearest_safe_action(sub.take(np.flatnonzero(rest)), speed[bad][rest], dpsi[bad][rest])
+        act = pick >= 0
+        speed[bad[act]] = ACTIONS[pick[act], 0] * sub.v_pref[act]
+        dpsi[bad[act]] = ACTIONS[pick[act], 1]
+        orca = ~act
+        speed[bad[orca]] = o_speed[orca]
+        dpsi[bad[orca]] = o_dpsi[orca]
+        how[bad] = pick
+        return speed, dpsi, how
+
+    def apply(self, obs: Observation, out: PolicyOutput) -> PolicyOutput:
+        """The policy's output with unsafe commands replaced; ``overridden`` and ``fallback`` (ORCA drove)
+        say where. Links and queries are left as they were: those messages were sent whatever the layer does.
+        """
+        speed, dpsi, how = self.choose(obs, out.speed, out.dpsi)
+        overridden = how != KEPT
+        fallback = (how == ORCA) | (how == NONE_SAFE)
+        action = out.action
+        if overridden.any():
+            action = (np.full(obs.n, -1, dtype=np.int64) if out.action is None
+                      else np.asarray(out.action, dtype=np.int64).copy())
+            action[overridden] = np.where(how[overridden] >= 0, how[overridden], -1)
+        return replace(out, speed=speed, dpsi=dpsi, action=action, overridden=overridden, fallback=fallback)
+
+
+class SafePolicy(Policy):
+    """Any policy with the safety layer under it (``NAME+safe`` in evaluation)."""
+
+    def __init__(self, inner: Policy, layer: SafetyLayer | None = None) -> None:
+        self.inner = inner
+        self.layer = layer or SafetyLayer()
+        self.name = f"{inner.name}+safe"
+        self.communicates = inner.communicates
+
+    def reset(self, seed: int) -> None:
+        self.inner.reset(seed)
+
+    def act(self, obs: Observation, lookup: IntentLookup | None = None) -> PolicyOutput:
+        return self.layer.apply(obs, self.inner.act(obs, lookup))
+
+    @property
+    def model_name(self) -> str:
+        return str(getattr(self.inner, "model_name", ""))
+
+
+def make_safety(mode: str, spec: SafetySpec | None = None) -> SafetyLayer | None:
+    """The layer for a ``--safety`` mode (None for ``none``); raises ValueError for an unknown mode."""
+    if mode == "none":
+        return None
+    if mode == "orca":
+        return SafetyLayer(spec)
+    raise ValueError(f"unknown safety mode {mode!r}; choose one of: {', '.join(SAFETY_MODES)}")
+
+
+__all__ = ["SAFETY_MODES", "KEPT", "ORCA", "NONE_SAFE", "PREFER", "SafetySpec", "SafetyLayer", "SafePolicy",
+           "make_safety"]
