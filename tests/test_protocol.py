@@ -496,6 +496,8 @@ SCHEMA = {
         "bytes_received": count,
         "compute_ms": _num(0, 1e9),
         "decision_ms": _num(0, 1e9),
+        "safety_override": lambda x: type(x) is bool,
+        "safety_fallback": lambda x: type(x) is bool,
     },
     "state": {
         "id": ident,
@@ -518,6 +520,7 @@ SCHEMA = {
         "policy": short_str,
         "comm": short_str,
         "model": short_str,
+        "safety": short_str,
     },
 }
 CLASSES = {"sense": Sense, "mission": Mission, "intent_query": IntentQuery, "intent_reply": IntentReply,
@@ -604,6 +607,7 @@ VALID_FIELDS = {
         "sensing": st.sampled_from(["world", "peers"]), "sensed": st.lists(s_id, max_size=8),
         "dropped": st.dictionaries(st.text(min_size=1, max_size=64), s_count, max_size=6),
         "policy": st.text(max_size=256), "comm": st.text(max_size=20), "model": st.text(max_size=20),
+        "safety": st.text(max_size=20),
     },
 }  # fmt: skip
 
@@ -650,6 +654,8 @@ def valid_wire(draw, tag=None):
             bytes_received=int(rng.integers(0, MAX_COUNT + 1)),
             compute_ms=draw(s_ms),
             decision_ms=float(rng.uniform(0, 100)),
+            safety_override=bool(rng.integers(0, 2)),
+            safety_fallback=bool(rng.integers(0, 2)),
         )
     else:
         for name, strategy in VALID_FIELDS[tag].items():
@@ -874,7 +880,8 @@ def mutated(draw):
         wire[extra] = draw(s_junk)
         return wire, tag, {extra}
     if how == "version":
-        wire["v"] = draw(st.sampled_from([0, 2, -1, "1", 1.0, True, None, 2**64 - 1, [1]]))
+        wire["v"] = draw(st.sampled_from([0, PROTOCOL_VERSION - 1, PROTOCOL_VERSION + 1, -1, str(PROTOCOL_VERSION),
+                                          float(PROTOCOL_VERSION), True, None, 2**64 - 1, [PROTOCOL_VERSION]]))
         return wire, tag, {"v"}
     if how == "tag":
         wire["t"] = draw(st.sampled_from([t for t in TAGS if t != tag] + ["", "Sense", None, 1, b"cmd"]))

@@ -21,6 +21,7 @@ import pytest
 from dmca.agent.observation import Observation
 from dmca.agent.onnx_policy import OnnxDmcaPolicy
 from dmca.agent.policy import IntentLookup, Policy, PolicyOutput
+from dmca.agent.safety import SafePolicy
 from dmca.deploy.launch import CHILD_ENV, default_model
 from dmca.sim_world.engine import BatchedEngine, EpisodeRecord
 from dmca.sim_world.scenarios import build
@@ -49,11 +50,15 @@ class PerAgent(Policy):
 
         if not outs:
             return self.policy.act(obs, lookup)
-        return PolicyOutput(**{f: cat(f) for f in ("speed", "dpsi", "action", "links", "link_ids", "asked")})
+        fields = ("speed", "dpsi", "action", "links", "link_ids", "asked", "overridden", "fallback")
+        return PolicyOutput(**{f: cat(f) for f in fields})
 
 
-def reference(scenario, model: str, comm: str, per_agent: bool, max_steps: int | None) -> EpisodeRecord:
+def reference(scenario, model: str, comm: str, per_agent: bool, max_steps: int | None,
+              safety: str = "orca") -> EpisodeRecord:
     policy: Policy = OnnxDmcaPolicy(model, link_rule=comm, threads=1)
+    if safety == "orca":  # the robots' default: the same layer under the same policy
+        policy = SafePolicy(policy)
     if per_agent:
         policy = PerAgent(policy)
     if max_steps is not None:
@@ -65,9 +70,11 @@ def reference(scenario, model: str, comm: str, per_agent: bool, max_steps: int |
     return e.records()[0]
 
 
-def launch(out: Path, scenario: str, n: int, model: str, comm: str, max_steps: int | None) -> dict:
+def launch(out: Path, scenario: str, n: int, model: str, comm: str, max_steps: int | None,
+           safety: str = "orca") -> dict:
     argv = [sys.executable, "-m", "dmca.deploy.cli", "launch", "--scenario", scenario, "--agents", str(n),
             "--policy", "dmca", "--model", model, "--comm", comm, "--mode", "lockstep", "--out", str(out),
+            "--safety", safety,
             "--fleet", f"parity-{scenario}", "--progress-every", "100",
             # generous: parity is about determinism when replies arrive (timeouts are test_runtime_faults')
             "--query-timeout-ms", "1000", "--deadline-ms", "10000"]  # fmt: skip
@@ -98,18 +105,24 @@ def compare(ref: EpisodeRecord, run_dir: Path) -> tuple[float, bool]:
 
 
 @pytest.mark.parametrize(
-    ("scenario", "n", "comm", "max_steps"),
+    ("scenario", "n", "comm", "max_steps", "safety"),
     [
-        ("circle", 6, "learned", None),  # the model's own link selection
-        ("obstacle_swap", 8, "distance:6", 300),  # every candidate within 6 m queried: many replies used
+        ("circle", 6, "learned", None, "none"),  # the model's own link selection, the bare policy
+        # every candidate within 6 m queried (many replies used), the safety layer on (the robots' default)
+        ("obstacle_swap", 8, "distance:6", 300, "orca"),
     ],
 )
-def test_distributed_lockstep_equals_in_process(tmp_path: Path, scenario: str, n: int, comm: str, max_steps):
+def test_distributed_lockstep_equals_in_process(tmp_path: Path, scenario: str, n: int, comm: str, max_steps,
+                                                safety: str):
     model = default_model()
-    summary = launch(tmp_path, scenario, n, model, comm, max_steps)
+    summary = launch(tmp_path, scenario, n, model, comm, max_steps, safety)
     assert summary["deadline_misses"] == 0 and summary["agents_lost"] == 0
     assert summary["messages"]["queries_failed"] == 0
-    ref = reference(build(scenario, n=n), model, comm, per_agent=True, max_steps=max_steps)
+    assert summary["safety"]["mode"] == safety
+    ref = reference(build(scenario, n=n), model, comm, per_agent=True, max_steps=max_steps, safety=safety)
+    if safety == "orca":
+        assert summary["safety"]["overrides"] == int(ref.n_overrides.sum())
+        assert summary["safety"]["fallbacks"] == int(ref.n_fallbacks.sum())
     diff, same_links = compare(ref, tmp_path)
     assert diff < 1e-9, f"trajectories differ by {diff}"
     assert same_links, "links differ"
@@ -117,7 +130,7 @@ def test_distributed_lockstep_equals_in_process(tmp_path: Path, scenario: str, n
     assert summary["messages"]["queries_sent"] == int(ref.n_asked.sum())
     if comm != "learned":
         assert summary["messages"]["links"] > 0
-    batched = reference(build(scenario, n=n), model, comm, per_agent=False, max_steps=max_steps)
+    batched = reference(build(scenario, n=n), model, comm, per_agent=False, max_steps=max_steps, safety=safety)
     bd = (
         float(np.abs(batched.positions - ref.positions).max())
         if batched.positions.shape == ref.positions.shape

@@ -571,8 +571,6 @@ class Cmd(Message):
         self._set("decision_ms", _float(k, "decision_ms", self.decision_ms, 0.0, MAX_MS))
         self._set("safety_override", _bool(k, "safety_override", self.safety_override))
         self._set("safety_fallback", _bool(k, "safety_fallback", self.safety_fallback))
-        if self.safety_fallback and not self.safety_override:
-            raise _err(k, "safety_fallback", "a fallback is an override: safety_override must be true too")
 
 
 def _str(kind: str, name: str, x: object, max_len: int) -> str:
