@@ -206,6 +206,12 @@ def _f64(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+def _per_robot(x: np.ndarray | float, n: int) -> np.ndarray:
+    """(n,) float64 from an (n,) array or a scalar (np.broadcast_to costs ~10 µs a call at batch 1)."""
+    a = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+    return a if a.size == n else np.full(n, a[0])
+
+
 class SafetyLayer:
     """The layer: :meth:`choose` decides per robot, :meth:`apply` turns a policy's output into a safe one."""
 
@@ -224,7 +230,7 @@ class SafetyLayer:
             _check_kernel(
                 _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.goal), _f64(obs.nb_pos),
                 _f64(obs.nb_vel), _f64(obs.nb_radius), np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
-                _f64(np.broadcast_to(speed, (n,))), _f64(np.broadcast_to(dpsi, (n,))),
+                _per_robot(speed, n), _per_robot(dpsi, n),
                 self.spec.horizon, self.spec.margin, self.dt, GOAL_TOLERANCE, safe,
             )  # fmt: skip
         return safe
@@ -237,8 +243,8 @@ class SafetyLayer:
             _nearest_kernel(
                 _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.v_pref), _f64(obs.goal),
                 _f64(obs.nb_pos), _f64(obs.nb_vel), _f64(obs.nb_radius),
-                np.ascontiguousarray(obs.nb_mask, dtype=np.bool_), _f64(np.broadcast_to(speed, (n,))),
-                _f64(np.broadcast_to(dpsi, (n,))), _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon,
+                np.ascontiguousarray(obs.nb_mask, dtype=np.bool_), _per_robot(speed, n),
+                _per_robot(dpsi, n), _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon,
                 self.spec.margin, self.spec.speed_weight, self.dt, GOAL_TOLERANCE, choice,
             )  # fmt: skip
         return choice
@@ -252,20 +258,22 @@ class SafetyLayer:
         """Per robot ``(speed, dpsi, how)``: the command to drive and how it was chosen (``how``: ``KEPT``,
         ``ORCA``, ``NONE_SAFE`` (ORCA, though it fails the check too) or the index of the action chosen)."""
         n = obs.n
-        speed = _f64(np.broadcast_to(speed, (n,))).copy()
-        dpsi = _f64(np.broadcast_to(dpsi, (n,))).copy()
+        speed = _per_robot(speed, n)
+        dpsi = _per_robot(dpsi, n)
         how = np.full(n, KEPT, dtype=np.int64)
         bad = np.flatnonzero(~self.is_safe(obs, speed, dpsi))
         if bad.size == 0:
             return speed, dpsi, how
-        sub = obs.take(bad)
+        speed, dpsi = speed.copy(), dpsi.copy()
+        sub = obs if bad.size == n else obs.take(bad)
         o_speed, o_dpsi = self.orca_command(sub)
         pick = np.full(bad.size, NONE_SAFE, dtype=np.int64)
         if self.spec.prefer == "orca":
             pick[self.is_safe(sub, o_speed, o_dpsi)] = ORCA
         rest = pick == NONE_SAFE
         if rest.any():
-            pick[rest] = self.nearest_safe_action(sub.take(np.flatnonzero(rest)), speed[bad][rest], dpsi[bad][rest])
+            near = sub if rest.all() else sub.take(np.flatnonzero(rest))
+            pick[rest] = self.nearest_safe_action(near, speed[bad][rest], dpsi[bad][rest])
         act = pick >= 0
         speed[bad[act]] = ACTIONS[pick[act], 0] * sub.v_pref[act]
         dpsi[bad[act]] = ACTIONS[pick[act], 1]

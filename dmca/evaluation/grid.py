@@ -209,6 +209,8 @@ def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial
     metrics = [trial_metrics(r) for r in records]
     row = make_row(cell, scens[0], metrics, seed, first_trial, wall)
     row["jitter"] = jitter
+    # collisions at the first step happen before any decision could avoid them (starts inside the horizon)
+    row["first_tick_collisions"] = int(sum(int((r.collision_step == 1).sum()) for r in records))
     return CellResult(cell, row, metrics, records[0], wall)
 
 
