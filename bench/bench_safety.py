@@ -23,13 +23,12 @@ import time
 os.environ.setdefault("NUMBA_NUM_THREADS", "1")
 
 import numpy as np  # noqa: E402
+from bench_orca import dense_state  # noqa: E402
 
 from dmca.agent.observation import Observation  # noqa: E402
 from dmca.agent.policy import PolicyOutput  # noqa: E402
 from dmca.agent.safety import KEPT, NONE_SAFE, ORCA, SafetyLayer  # noqa: E402
 from dmca.sim_world.dynamics import ACTIONS  # noqa: E402
-
-from bench_orca import dense_state  # noqa: E402
 
 
 def spread(obs: Observation, factor: float) -> Observation:

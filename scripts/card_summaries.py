@@ -1,5 +1,7 @@
 """Copy each learned model's evaluation (docs/results/*/results.json) into its model card, and add a note on
-training time. Run after ``scripts/final_eval.sh``.
+training time. Run after ``scripts/final_eval.sh``. The grids ran the bare policy (``"safety": "none"``); the
+safety report (docs/results/safety, ``python -m dmca.evaluation.safety_report``) adds the same model with the
+safety layer under it (``safety_layer``: per family, success and collision rates and overrides per 1000).
 
 Usage: .venv/bin/python scripts/card_summaries.py [--results docs/results] [--note NAME=TEXT ...]
 """
@@ -26,7 +28,21 @@ def summary(results: Path, policy: str) -> dict:
         if rows:
             grids[g] = {str(r["n_agents"]): {k: r[k] for k in KEEP} for r in rows}
     return {"source": f"{results} (python -m dmca.evaluation.reproduce), 20 trials per cell, 50 for random",
-            "grids": grids}
+            "safety": "none", "grids": grids}
+
+
+def safety_summary(results: Path, policy: str) -> dict:
+    """Per family of the safety report: the model with the layer (``policy+safe``), agent-weighted."""
+    fams: dict[str, dict] = {}
+    for p in sorted((results / "safety").glob("*/results.json")):
+        rows = [r for r in json.loads(p.read_text()) if r["policy"] == f"{policy}+safe"]
+        if not rows:
+            continue
+        w = [r["n_agents"] * r["trials"] for r in rows]
+        fams[p.parent.name] = {k: round(sum(r[k] * x for r, x in zip(rows, w)) / sum(w), 4)
+                               for k in ("success_rate", "collision_rate", "overrides_per_1000")}
+    return {"source": f"{results / 'safety'} (python -m dmca.evaluation.safety_report)", "safety": "orca",
+            "families": fams} if fams else {}
 
 
 def main() -> int:
@@ -43,6 +59,9 @@ def main() -> int:
         if not ev["grids"]:
             continue
         card["evaluation"] = ev
+        layer = safety_summary(Path(a.results), name)
+        if layer:
+            card["safety_layer"] = layer
         if name in notes:
             card.setdefault("training", {})["note"] = notes[name]
         card_path.write_text(json.dumps(card, indent=1) + "\n")

@@ -63,8 +63,8 @@ def test_head_on_pair_is_turned_away() -> None:
                                         action=np.array([2])))
     assert out.overridden[0]
     assert min_gap_over(layer, obs, out.speed[0], out.dpsi[0]) >= layer.spec.margin - 1e-9
-    # prefer="nearest": the nearest safe action, a turn to the right (negative heading change)
-    near = SafetyLayer(SafetySpec(prefer="nearest")).apply(
+    # handover="never": the nearest safe action, a turn to the right (negative heading change)
+    near = SafetyLayer(SafetySpec(handover="never")).apply(
         obs, PolicyOutput(speed=np.array([1.0]), dpsi=np.array([0.0]), action=np.array([2])))
     assert near.overridden[0] and not near.fallback[0]
     assert near.dpsi[0] < 0 and near.action[0] in range(11)
@@ -140,7 +140,7 @@ def test_batched_equals_one_by_one_and_is_deterministic() -> None:
 
 def test_spec_and_mode_are_checked() -> None:
     for bad in ({"horizon": 0.0}, {"horizon": float("nan")}, {"margin": -0.1}, {"speed_weight": 0.0},
-                {"prefer": "left"}):
+                {"handover": "left"}):
         with pytest.raises(ValueError):
             SafetySpec(**bad)
     assert make_safety("none") is None

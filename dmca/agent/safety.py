@@ -9,8 +9,9 @@ and holds when peers do not answer. Per robot:
    the command gives (its new heading, its speed) until the horizon ends or it would reach its goal (where
    the world stops it), every sensed neighbour keeps its sensed velocity, and no centre distance may fall
    below ``r_i + r_j + margin``. A neighbour already closer than that may not come any closer.
-2. Else **hand over to ORCA** (our ORCA, without its random perturbation, so the layer stays deterministic;
-   its velocity converted by the unicycle rule) when ORCA's command passes the same check.
+2. Else, when what makes it unsafe is standing still (a static obstacle, a robot parked or stopped), **hand
+   over to ORCA** (our ORCA, without its random perturbation, so the layer stays deterministic; its velocity
+   converted by the unicycle rule) if ORCA's command passes the same check.
 3. Else the **nearest safe action** of the 11 (DESIGN §2), nearest by ``|Δ heading change| / (π/12) +
    speed_weight · |Δ speed| / (v_pref / 2)`` (one step of the action grid costs 1), ties to the smaller
    speed change (turn rather than brake: braking in front of a static obstacle leaves a robot stuck there),
@@ -18,11 +19,14 @@ and holds when peers do not answer. Per robot:
 4. Else (nothing passes) ORCA's command all the same: it is reciprocal, so it resolves what a
    constant-velocity check cannot.
 
-``prefer = "nearest"`` swaps steps 2 and 3 (the nearest action first). Measured on held-out mixed-fleet
-scenes (5 draws each, validation seeds; docs/results/safety.md): with the nearest action first, robots
-that the policy keeps steering at a large obstacle are deflected step after step and many time out
-(success 0.82-0.86 where ORCA has 0.97); handing over to ORCA first brought them home (0.97), at equal
-overrides and no collision.
+Why step 2 asks what is in the way (``handover``; measured on validation trials and scenes, never on the
+reported ones, docs/results/safety/README.md): handing every unsafe proposal to ORCA (``always``) brought
+robots that the policy steers at large obstacles home (mixed fleets with 2.8 m blocks: 0.89-0.94 of robots
+home against 0.83-0.86 with the nearest action), but in the dense 30-robot circle it took over for 32 % of
+decisions and slowed the crowd into timeouts (0.94 home against 1.00); the nearest action alone (``never``)
+changed only 0.6 % of those decisions. ``static`` keeps the learned policy in charge among moving robots,
+where it is good and ORCA deadlocks, and gives static obstacles to ORCA, which handles them: circle 30
+1.00 (0.6 % overridden), blocks 0.91, parked robots 0.98.
 
 This is the hybrid of Fan, Long et al. (IJRR 2020, arXiv 1808.03841: hand over to a safe policy near
 danger) in the form of a shield (MAMPS, arXiv 1910.12639: keep the learned action whenever it is still
@@ -54,8 +58,9 @@ SAFETY_MODES = ("none", "orca")
 KEPT, ORCA, NONE_SAFE = -1, -2, -3
 """How a command was chosen: the proposal kept; ORCA's command (it passed the check); ORCA's command though
 nothing passed; 0..10 is the index of the action chosen instead."""
-PREFER = ("orca", "nearest")
-"""What replaces an unsafe proposal first: ORCA's command (if it passes the check), or the nearest action."""
+HANDOVER = ("static", "always", "never")
+"""When an unsafe proposal goes to ORCA's command (if that passes the check) before the nearest safe action:
+when something that does not move is in its way, always, or never."""
 
 _ACTION_FRAC = np.ascontiguousarray(ACTIONS[:, 0])
 _ACTION_DPSI = np.ascontiguousarray(ACTIONS[:, 1])
@@ -63,6 +68,8 @@ _HEADING_STEP = math.pi / 12.0
 """One step of the action grid in heading change (rad)."""
 _SPEED_STEP = 0.5
 """One step of the action grid in speed, as a fraction of v_pref."""
+_STOPPED_SPEED = 1e-3
+"""m/s: a robot sensed slower than this is treated as standing still (OrcaPolicy's ``stopped_speed``)."""
 
 
 @dataclass(frozen=True)
@@ -70,24 +77,31 @@ class SafetySpec:
     """The layer's parameters (see the module docstring for units and ranges)."""
 
     horizon: float = 2.0
-    """s, in (0, 10]: the proposed command must stay collision-free this long."""
+    """s, in (0, 10]: how long the command must stay clear of static obstacles and stopped robots."""
+    agent_horizon: float = 2.0
+    """s, in (0, horizon]: how long it must stay clear of moving robots (their sensed velocity held). Shorter
+    vetoes fewer of a policy's moves in dense crowds (30-robot swap: 4 % of decisions at 1 s, 13 % at 2 s,
+    same success), but at 1 s fast robots of a mixed fleet (1.5 m/s) collided (2 % of robots)."""
     margin: float = 0.05
     """m, in [0, 1]: clearance kept beyond ``r_i + r_j``."""
     speed_weight: float = 1.0
     """in [0.1, 10]: cost of one speed step (v_pref / 2) against one heading step (π/12) when ranking."""
-    prefer: str = "orca"
-    """``orca``: an unsafe proposal is replaced by ORCA's command when that passes the check, else by the
-    nearest safe action; ``nearest``: the nearest safe action first, ORCA only when none is safe."""
+    handover: str = "static"
+    """When an unsafe proposal is handed to ORCA (if ORCA's command passes the check) before the nearest safe
+    action is tried: ``static`` (a static obstacle or a stopped robot makes it unsafe), ``always``, ``never``."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.horizon) and 0.0 < self.horizon <= 10.0):
             raise ValueError(f"safety horizon must be in (0, 10] s, got {self.horizon}")
+        if not (math.isfinite(self.agent_horizon) and 0.0 < self.agent_horizon <= self.horizon):
+            raise ValueError(f"safety agent_horizon must be in (0, horizon = {self.horizon}] s, "
+                             f"got {self.agent_horizon}")
         if not (math.isfinite(self.margin) and 0.0 <= self.margin <= 1.0):
             raise ValueError(f"safety margin must be in [0, 1] m, got {self.margin}")
         if not (math.isfinite(self.speed_weight) and 0.1 <= self.speed_weight <= 10.0):
             raise ValueError(f"safety speed_weight must be in [0.1, 10], got {self.speed_weight}")
-        if self.prefer not in PREFER:
-            raise ValueError(f"safety prefer must be one of {', '.join(PREFER)}, got {self.prefer!r}")
+        if self.handover not in HANDOVER:
+            raise ValueError(f"safety handover must be one of {', '.join(HANDOVER)}, got {self.handover!r}")
 
 
 @njit(cache=True, inline="always")
@@ -110,16 +124,16 @@ def _segment_min2(px: float, py: float, wx: float, wy: float, length: float) -> 
 def _is_safe(
     i: int, speed: float, dpsi: float, pos: np.ndarray, heading: np.ndarray, radius: np.ndarray,
     goal: np.ndarray, nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray,
-    horizon: float, margin: float, dt: float, tol: float,
+    nb_is_agent: np.ndarray, horizon: float, agent_horizon: float, margin: float, dt: float, tol: float,
 ) -> bool:  # fmt: skip
     psi = heading[i] + dpsi
     c = math.cos(psi)
     s = math.sin(psi)
     vx = speed * c
     vy = speed * s
-    # The robot moves until the horizon, or until the step at which it would be inside its goal disk
-    # (the world stops it there); after that it stands still.
-    t_move = horizon
+    # The robot moves until the step at which it would be inside its goal disk (the world stops it there);
+    # after that it stands still.
+    t_move = 1e9
     if speed <= 1e-9:
         t_move = 0.0
     else:
@@ -132,8 +146,7 @@ def _is_safe(
             steps = math.ceil(t_in / dt - 1e-9)
             if steps < 1:
                 steps = 1
-            if steps * dt < t_move:
-                t_move = steps * dt
+            t_move = steps * dt
     for k in range(nb_pos.shape[1]):
         if not nb_mask[i, k]:
             continue
@@ -146,12 +159,15 @@ def _is_safe(
         need2 = need * need if need > 0.0 else 0.0
         ux = nb_vel[i, k, 0]
         uy = nb_vel[i, k, 1]
+        moving = nb_is_agent[i, k] and ux * ux + uy * uy >= _STOPPED_SPEED * _STOPPED_SPEED
+        h = agent_horizon if moving else horizon
+        t1 = t_move if t_move < h else h
         wx = ux - vx
         wy = uy - vy
-        if _segment_min2(px, py, wx, wy, t_move) < need2:
+        if _segment_min2(px, py, wx, wy, t1) < need2:
             return False
-        if t_move < horizon and (ux != 0.0 or uy != 0.0):
-            if _segment_min2(px + wx * t_move, py + wy * t_move, ux, uy, horizon - t_move) < need2:
+        if moving and t1 < h:
+            if _segment_min2(px + wx * t1, py + wy * t1, ux, uy, h - t1) < need2:
                 return False
     return True
 
@@ -159,20 +175,20 @@ def _is_safe(
 @njit(cache=True)
 def _check_kernel(
     pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, goal: np.ndarray, nb_pos: np.ndarray,
-    nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, speed: np.ndarray, dpsi: np.ndarray,
-    horizon: float, margin: float, dt: float, tol: float, safe: np.ndarray,
+    nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray, speed: np.ndarray,
+    dpsi: np.ndarray, horizon: float, agent_horizon: float, margin: float, dt: float, tol: float, safe: np.ndarray,
 ) -> None:  # fmt: skip
     for i in range(pos.shape[0]):
         safe[i] = _is_safe(i, speed[i], dpsi[i], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius, nb_mask,
-                           horizon, margin, dt, tol)
+                           nb_is_agent, horizon, agent_horizon, margin, dt, tol)
 
 
 @njit(cache=True)
 def _nearest_kernel(
     pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, v_pref: np.ndarray, goal: np.ndarray,
-    nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray,
-    speed: np.ndarray, dpsi: np.ndarray, frac: np.ndarray, turn: np.ndarray,
-    horizon: float, margin: float, speed_weight: float, dt: float, tol: float, choice: np.ndarray,
+    nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray,
+    speed: np.ndarray, dpsi: np.ndarray, frac: np.ndarray, turn: np.ndarray, horizon: float,
+    agent_horizon: float, margin: float, speed_weight: float, dt: float, tol: float, choice: np.ndarray,
 ) -> None:  # fmt: skip
     n_act = frac.shape[0]
     key = np.empty(n_act)
@@ -197,7 +213,7 @@ def _nearest_kernel(
         for r in range(n_act):
             a = order[r]
             if _is_safe(i, frac[a] * vp, turn[a], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius,
-                        nb_mask, horizon, margin, dt, tol):
+                        nb_mask, nb_is_agent, horizon, agent_horizon, margin, dt, tol):
                 choice[i] = a
                 break
 
@@ -230,8 +246,8 @@ class SafetyLayer:
             _check_kernel(
                 _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.goal), _f64(obs.nb_pos),
                 _f64(obs.nb_vel), _f64(obs.nb_radius), np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
-                _per_robot(speed, n), _per_robot(dpsi, n),
-                self.spec.horizon, self.spec.margin, self.dt, GOAL_TOLERANCE, safe,
+                np.ascontiguousarray(obs.nb_is_agent, dtype=np.bool_), _per_robot(speed, n), _per_robot(dpsi, n),
+                self.spec.horizon, self.spec.agent_horizon, self.spec.margin, self.dt, GOAL_TOLERANCE, safe,
             )  # fmt: skip
         return safe
 
@@ -243,8 +259,9 @@ class SafetyLayer:
             _nearest_kernel(
                 _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.v_pref), _f64(obs.goal),
                 _f64(obs.nb_pos), _f64(obs.nb_vel), _f64(obs.nb_radius),
-                np.ascontiguousarray(obs.nb_mask, dtype=np.bool_), _per_robot(speed, n),
-                _per_robot(dpsi, n), _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon,
+                np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
+                np.ascontiguousarray(obs.nb_is_agent, dtype=np.bool_), _per_robot(speed, n),
+                _per_robot(dpsi, n), _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon, self.spec.agent_horizon,
                 self.spec.margin, self.spec.speed_weight, self.dt, GOAL_TOLERANCE, choice,
             )  # fmt: skip
         return choice
@@ -268,8 +285,14 @@ class SafetyLayer:
         sub = obs if bad.size == n else obs.take(bad)
         o_speed, o_dpsi = self.orca_command(sub)
         pick = np.full(bad.size, NONE_SAFE, dtype=np.int64)
-        if self.spec.prefer == "orca":
-            pick[self.is_safe(sub, o_speed, o_dpsi)] = ORCA
+        hand = self.spec.handover
+        if hand != "never":
+            to_orca = np.ones(bad.size, dtype=bool)
+            if hand == "static":  # only where something that does not move is in the way
+                nb_speed = np.hypot(sub.nb_vel[..., 0], sub.nb_vel[..., 1])
+                still = sub.nb_mask & (~sub.nb_is_agent | (nb_speed < _STOPPED_SPEED))
+                to_orca = ~self.is_safe(replace(sub, nb_mask=still), speed[bad], dpsi[bad])
+            pick[to_orca & self.is_safe(sub, o_speed, o_dpsi)] = ORCA
         rest = pick == NONE_SAFE
         if rest.any():
             near = sub if rest.all() else sub.take(np.flatnonzero(rest))
@@ -327,5 +350,5 @@ def make_safety(mode: str, spec: SafetySpec | None = None) -> SafetyLayer | None
     raise ValueError(f"unknown safety mode {mode!r}; choose one of: {', '.join(SAFETY_MODES)}")
 
 
-__all__ = ["SAFETY_MODES", "KEPT", "ORCA", "NONE_SAFE", "PREFER", "SafetySpec", "SafetyLayer", "SafePolicy",
+__all__ = ["SAFETY_MODES", "KEPT", "ORCA", "NONE_SAFE", "HANDOVER", "SafetySpec", "SafetyLayer", "SafePolicy",
            "make_safety"]

@@ -90,8 +90,9 @@ def summary_markdown(by_family: dict[str, list[dict[str, Any]]], learned: list[s
         "# The safety layer under every policy", "",
         f"`{command}`", "",
         "Every learned policy bare and with the safety layer (`+safe`, `dmca/agent/safety.py`, defaults: 2 s "
-        "horizon, 0.05 m margin, ORCA hand-over first), ORCA beside them. Rates are over all agents of all "
-        "cells of the family (agent-weighted); per-cell tables are in each family's `results.md`. "
+        "horizon, 0.05 m margin, ORCA hand-over when something static is in the way), ORCA beside them. "
+        "Rates are over all agents of all cells of the family (agent-weighted); per-cell tables are in each "
+        "family's `results.md`. "
         "Overrides: decisions per 1000 the layer replaced; ORCA: of those, the ones ORCA's command drove. "
         "Checks (issue): with the layer CR = 0; SR >= the bare policy's and >= ORCA's - 0.02; on circle and "
         f"swap cells overrides <= {OVERRIDE_BUDGET:g} per 1000.", "",
