@@ -9,6 +9,14 @@ Example (paper Table 2 baselines)::
 (for a file, ``--agents`` and ``--radius`` are ignored). ``--policies`` takes comma-separated policy specs
 (``orca``, ``bvc``, ``straight``, ``dmca``, ``dmca-lc``, ``ga3c``, a model path; learned ones optionally
 ``+none``, ``+broadcast``, ``+distance:D``).
+
+``--suite general`` runs the general validation suite instead of a grid (:mod:`dmca.evaluation.suite`)::
+
+    dmca eval --suite general --split validation --trials 10 --policies orca,dmca --out out/general
+
+``--suite`` and ``--scenario`` exclude each other; with ``--suite``, ``--agents``, ``--radius``,
+``--first-trial`` and ``--jitter`` do not apply (the families draw their own sizes), and ``--split`` and
+``--families`` apply only to it. A bad combination is a one-line error (exit code 2).
 """
 
 from __future__ import annotations
@@ -30,8 +38,16 @@ from dmca.sim_world.scenarios import get_spec
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", required=True,
+    p.add_argument("--scenario", default=None,
                    help="comma list of scenario names (dmca scenario list) and/or scenario .json files")
+    p.add_argument("--suite", default=None,
+                   help="run a validation suite instead of a grid: general (every family of dmca scenario "
+                        "suite on fixed seeds); excludes --scenario")
+    p.add_argument("--split", default=None,
+                   help="suite seeds: validation (default; select checkpoints on it) or report (reported "
+                        "tables only)")
+    p.add_argument("--families", default=None,
+                   help="suite only: comma list of families (default: all; dmca scenario suite lists them)")
     p.add_argument("--agents", default=None,
                    help="comma list of agent counts, e.g. 4,6,10,20,30 (default: the scenario's default; "
                         "ignored for files)")
@@ -41,13 +57,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of policies: orca, bvc, straight, dmca, dmca-lc, ga3c or a model path; "
                         "learned ones take a link rule: dmca+none, dmca+broadcast, dmca+distance:6 "
                         "(default: orca)")
-    p.add_argument("--trials", default="20",
-                   help="trials per cell (default 20; the paper uses 20, 50 for random)")
+    p.add_argument("--trials", default=None,
+                   help="trials per cell (default 20; the paper uses 20, 50 for random); with --suite, "
+                        "scenes per family (default 10)")
     p.add_argument("--out", required=True, help="output folder (created)")
     p.add_argument("--seed", default="0", help="policy seed, the same for every cell (default 0)")
-    p.add_argument("--first-trial", default="0",
+    p.add_argument("--first-trial", default=None,
                    help="id of the first trial (trial k jitters starts with seed k; default 0)")
-    p.add_argument("--jitter", default="0.05",
+    p.add_argument("--jitter", default=None,
                    help="start jitter bound in metres per trial (default 0.05; 0: exact layouts)")
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--quiet", action="store_true", help="no progress output on stderr")
@@ -211,15 +228,97 @@ def command_line(args: argparse.Namespace) -> str:
     return " ".join(shlex.quote(p) for p in parts)
 
 
-def run(args: argparse.Namespace) -> int:
-    grid = build_grid(args)
-    if args.agents is not None and all(is_scenario_file(s) for s in grid.scenarios):
-        print("dmca eval: note: --agents/--radius are ignored for scenario files", file=sys.stderr)
-    out = Path(args.out)
+GRID_DEFAULTS = {"trials": "20", "first_trial": "0", "jitter": "0.05"}
+GRID_ONLY = (("agents", "--agents"), ("radius", "--radius"), ("first_trial", "--first-trial"),
+             ("jitter", "--jitter"))
+SUITE_ONLY = (("split", "--split"), ("families", "--families"))
+
+
+def check_mode(args: argparse.Namespace) -> str:
+    """'grid' or 'suite'; a bad combination of flags is a one-line :class:`UserError`."""
+    if args.suite is not None and args.scenario is not None:
+        raise UserError("--suite and --scenario exclude each other; give one of them")
+    if args.suite is None and args.scenario is None:
+        raise UserError("give --scenario NAMES (a grid) or --suite general (the validation suite)")
+    if args.suite is None:
+        for key, flag in SUITE_ONLY:
+            if getattr(args, key) is not None:
+                raise UserError(f"{flag} applies only to --suite; drop it or use --suite general")
+        return "grid"
+    from dmca.evaluation.suite import SUITES
+
+    if args.suite not in SUITES:
+        raise UserError(f"--suite: unknown suite {args.suite!r}; choose one of: {', '.join(SUITES)}")
+    for key, flag in GRID_ONLY:
+        if getattr(args, key) is not None:
+            raise UserError(f"{flag} does not apply to --suite (the families draw their own scenes); drop it")
+    return "suite"
+
+
+def suite_command_line(args: argparse.Namespace, split: str, trials: int) -> str:
+    parts = ["dmca", "eval", "--suite", args.suite, "--split", split, "--trials", str(trials)]
+    if args.families is not None:
+        parts += ["--families", args.families]
+    parts += ["--policies", args.policies, "--seed", str(args.seed), "--out", str(args.out)]
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def run_suite_cli(args: argparse.Namespace) -> int:
+    from dmca.evaluation.suite import (
+        DEFAULT_SPLIT,
+        DEFAULT_TRIALS,
+        SPLITS,
+        mean_over_families,
+        parse_families,
+        run_suite,
+        split_seeds,
+        suite_markdown,
+    )
+
+    split = DEFAULT_SPLIT if args.split is None else args.split.strip()
+    trials = DEFAULT_TRIALS if args.trials is None else _int(args.trials, "--trials", 1)
+    split_seeds(split, trials)
+    families = parse_families(args.families)
+    policies = parse_policies(args.policies)
+    seed = _int(args.seed, "--seed", 0)
+    out = _out_dir(args.out)
+    command = suite_command_line(args, split, trials)
+    t0 = time.perf_counter()
+    results = run_suite(policies, split, trials, seed, families, progress=not args.quiet)
+    wall = time.perf_counter() - t0
+    rows = [r.row for r in results]
+    (out / "results.json").write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+    (out / "results.md").write_text(suite_markdown(rows, command), encoding="utf-8")
+    meta = {"command": command, "suite": args.suite, "split": split,
+            "seeds": [SPLITS[split][0], SPLITS[split][trials - 1]], "trials": trials, "families": families,
+            "policies": [p.label for p in policies], "seed": seed, "wall_s": round(wall, 2),
+            "mean_over_families": mean_over_families(rows), "python": platform.python_version(),
+            "machine": platform.machine()}
+    (out / "run.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
+    print(f"{len(rows)} (family, policy) rows in {wall:.1f} s; wrote {out / 'results.json'}, "
+          f"{out / 'results.md'}")
+    return 0
+
+
+def _out_dir(path: str) -> Path:
+    out = Path(path)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"--out {out}: cannot create the folder ({exc.strerror})") from None
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    if check_mode(args) == "suite":
+        return run_suite_cli(args)
+    for key, default in GRID_DEFAULTS.items():
+        if getattr(args, key) is None:
+            setattr(args, key, default)
+    grid = build_grid(args)
+    if args.agents is not None and all(is_scenario_file(s) for s in grid.scenarios):
+        print("dmca eval: note: --agents/--radius are ignored for scenario files", file=sys.stderr)
+    out = _out_dir(args.out)
     command = command_line(args)
     t0 = time.perf_counter()
     results = run_grid(grid, progress=not args.quiet)

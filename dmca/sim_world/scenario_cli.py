@@ -4,7 +4,10 @@
 * ``dmca scenario show NAME [--agents N] [--radius R] [--trial K] [--exact] [--param KEY=VALUE ...]``:
   print trial K of a built-in scenario as a scenario JSON file;
 * ``dmca scenario save NAME ... --out FILE``: write it to FILE (edit it, then ``dmca eval --scenario FILE``);
-* ``dmca scenario check FILE``: validate a scenario file (exit code 2 with a one-line reason if bad).
+* ``dmca scenario check FILE``: validate a scenario file (exit code 2 with a one-line reason if bad);
+* ``dmca scenario suite``: the families of the general validation suite (``dmca eval --suite general``);
+  ``dmca scenario show general/FAMILY --trial SEED`` prints scene SEED of a family (seeds: see
+  ``dmca/evaluation/suite.py``; ``--agents``, ``--radius``, ``--exact`` and ``--param`` do not apply).
 """
 
 from __future__ import annotations
@@ -21,10 +24,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     sub = p.add_subparsers(dest="action", metavar="ACTION")
     sub.required = True
     sub.add_parser("list", help="list the built-in scenarios")
+    sub.add_parser("suite", help="list the families of the general validation suite (general/FAMILY)")
     for name, text in (("show", "print a built-in scenario as JSON"),
                        ("save", "save a built-in scenario as JSON")):
         q = sub.add_parser(name, help=text)
-        q.add_argument("name", help="scenario name (see: dmca scenario list)")
+        q.add_argument("name", help="scenario name (see: dmca scenario list) or general/FAMILY (see: dmca "
+                                    "scenario suite)")
         q.add_argument("--agents", type=str, default=None, help="number of agents (default: the scenario's)")
         q.add_argument("--radius", type=str, default=None,
                        help="agent radius in metres (default: the scenario's)")
@@ -49,9 +54,29 @@ def _number(text: str, what: str) -> float:
     return v
 
 
+GENERAL_PREFIX = "general/"
+
+
+def _build_general(args: argparse.Namespace) -> Scenario:
+    from dmca.sim_world.scenarios.general import scene
+
+    for flag, val in (("--agents", args.agents), ("--radius", args.radius), ("--exact", args.exact or None),
+                      ("--param", args.param or None)):
+        if val is not None:
+            raise UserError(f"{flag} does not apply to {args.name} (a family draws its own scene); use --trial "
+                            "SEED")
+    try:
+        seed = int(args.trial)
+    except ValueError:
+        raise UserError(f"--trial: {args.trial!r} is not an integer") from None
+    return scene(args.name[len(GENERAL_PREFIX):], seed)
+
+
 def _build(args: argparse.Namespace) -> Scenario:
     from dmca.sim_world.scenarios import build
 
+    if args.name.startswith(GENERAL_PREFIX):
+        return _build_general(args)
     n = None
     if args.agents is not None:
         try:
@@ -86,6 +111,18 @@ def _list() -> None:
         if spec.params:
             ps = ", ".join(k if v != v else f"{k}={v:g}" for k, v in spec.params.items())
             print(f"  {spec.name:<16} {ps}")
+    print("\nThe general validation suite's procedural families (general/FAMILY): dmca scenario suite")
+
+
+def _suite() -> None:
+    from dmca.sim_world.scenarios.general import FAMILIES
+
+    print(f"{'family':<28} {'N':>6} {'obstacles':>9}  description")
+    for f in FAMILIES.values():
+        print(f"{GENERAL_PREFIX + f.name:<28} {f'{f.n_range[0]}-{f.n_range[1]}':>6} "
+              f"{'yes' if f.obstacles else 'no':>9}  {f.description}")
+    print("\nEvery family: radius U[0.2, 0.5] m, v_pref U[0.5, 1.5] m/s per robot. Show one scene: dmca scenario "
+          "show general/FAMILY --trial SEED. Run them: dmca eval --suite general (seeds: dmca/evaluation/suite.py).")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -93,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.action == "list":
         _list()
+    elif args.action == "suite":
+        _suite()
     elif args.action == "show":
         sys.stdout.write(dumps_scenario(_build(args)))
     elif args.action == "save":
