@@ -53,6 +53,11 @@ TIME_FACTOR = 3.0
 WALL_GAP = 0.1
 """Surface gap between neighbouring disks of a wall: below the smallest robot's diameter (0.4 m), so no
 robot slips through a wall."""
+WALL_RADIUS = (0.3, 0.45)
+"""Radius range of a wall's disks, metres. Not smaller: a robot senses its K_obs = 10 nearest neighbours
+(DESIGN §3), agents and obstacles alike, and a wall of 0.2 m disks fills all 10 slots within about 2.5 m, so
+a robot in a corridor no longer sees the robot coming the other way (ORCA then collided with 22 % of the
+robots in the corridor family; with these disks 2-4 %)."""
 TRAINING_SEEDS = range(0, 1_000_000)
 """Seeds reserved for training's generator; the suite's splits (dmca.evaluation.suite) use none of them."""
 STREAM_BASE = 7000
@@ -72,7 +77,7 @@ class Family:
     n_range: tuple[int, int]
     """Smallest and largest N the family draws."""
     obstacles: bool
-    """The family has static obstacles."""
+    """The family may have static obstacles (False: it never has any)."""
     description: str
     stream: int
     """Random stream (fixed forever: changing it changes every seeded scene of the family)."""
@@ -317,13 +322,14 @@ def random_obstacles(rng: np.random.Generator) -> Scenario:
 
 
 def walls_doorway(rng: np.random.Generator) -> Scenario:
-    """Wall with a doorway: a straight wall 12-20 m long of small disks (r 0.15-0.25 m, 10 cm apart, so
-    nothing slips through) with one doorway 1.4-2.5 m wide (clear width) within 2 m of its middle; N in 2..16
-    robots on both sides, each starting 2-6 m from the wall and going to the other side on a straight line
-    through the doorway (so the doorway is on every robot's way: two-way traffic through one door)."""
+    """Wall with a doorway: a straight wall 12-20 m long of disks (r 0.3-0.45 m, 10 cm apart, so nothing
+    slips through; see WALL_RADIUS) with one doorway 1.6-3.0 m wide (clear width) within 2 m of its middle;
+    N in 2..10 robots, each starting 2-6 m from the wall and going to the other side on a straight line
+    through the doorway (so the doorway is on every robot's way); half the draws start every robot on one
+    side (one-way traffic), half on both (two-way traffic through one door)."""
     n = int(rng.integers(2, 11))
     half_len = rng.uniform(6.0, 10.0)
-    rw = rng.uniform(0.3, 0.45)
+    rw = rng.uniform(*WALL_RADIUS)
     door_y, door_w = rng.uniform(-2.0, 2.0), rng.uniform(1.6, 3.0)
     lo, hi = door_y - door_w / 2.0 - rw, door_y + door_w / 2.0 + rw
     oc = np.concatenate([_wall(np.array([0.0, -half_len]), np.array([0.0, lo]), rw),
@@ -349,13 +355,13 @@ def walls_doorway(rng: np.random.Generator) -> Scenario:
 
 
 def corridor(rng: np.random.Generator) -> Scenario:
-    """Corridor: two parallel walls of small disks (r 0.15-0.25 m, 10 cm apart) 6-12 m long with a clear
-    width of 2.2-3.5 m; N in 2..16 robots start 0.5-4 m beyond either end and go to the far end, in the lanes
-    of the corridor (straight lines that stay inside it): two-way traffic in a corridor (Fan, Long et al.'s
-    corridor scene)."""
+    """Corridor: two parallel walls of disks (r 0.3-0.45 m, 10 cm apart; see WALL_RADIUS) 6-12 m long with a
+    clear width of 2.6-4.0 m; N in 2..12 robots start 0.5-4 m beyond either end and go to the far end, in the
+    lanes of the corridor (straight lines that stay inside it): two-way traffic in a corridor (Fan, Long et
+    al.'s corridor scene)."""
     n = int(rng.integers(2, 13))
     half_len, width = rng.uniform(3.0, 6.0), rng.uniform(2.6, 4.0)
-    rw = rng.uniform(0.3, 0.45)
+    rw = rng.uniform(*WALL_RADIUS)
     yw = width / 2.0 + rw
     oc = np.concatenate([_wall(np.array([-half_len, s * yw]), np.array([half_len, s * yw]), rw)
                          for s in (-1.0, 1.0)])
@@ -479,7 +485,7 @@ FAMILIES: dict[str, Family] = {f.name: f for f in (
     Family("random_crowd", random_crowd, (2, 30), False, "random starts/goals at a random density", 3),
     Family("crossing_streams", crossing_streams, (2, 30), False,
            "two 1-2 lane streams cross at a random angle in [30, 150] degrees", 4),
-    Family("group_swap", group_swap, (4, 30), False,
+    Family("group_swap", group_swap, (4, 30), True,
            "two random groups swap places (half the draws with a disk between them)", 5),
     Family("formation_change", formation_change, (4, 25), False,
            "grid/line/ring/wedge to another formation, random slot assignment", 6),
