@@ -18,9 +18,11 @@ the slowest robot's straight-line time, never below the paper's 500 steps. Every
 generator, so it stays deterministic); starts, goals and obstacles keep a surface gap of at least
 ``CLEARANCE`` (12 cm).
 
-The idea of training on many scene families at once, with mixed robots, is Fan, Long et al., "Distributed
-multi-robot collision avoidance via deep reinforcement learning for navigation in complex scenarios", IJRR
-2020 (arXiv 1808.03841), §5: random, circle, crossing, group swap, corridor and obstacle scenes.
+The idea of training on many scene families at once, with robots of different sizes, is Fan, Long et al.,
+"Fully distributed multi-robot collision avoidance via deep reinforcement learning for safe and efficient
+navigation in complex scenarios", IJRR 2020 (arXiv 1808.03841): a multi-scenario, multi-stage training
+whose policy carried over to heterogeneous robots and scenes it had not seen (cited by issue 31). The
+families here follow the kinds of scene listed in DESIGN §5 and issue 31, not their exact layouts.
 
 Parked robots (family ``parked``) start on their goals (start == goal is valid; they arrive on the first
 step and then stand still as agents, like any robot at its goal, DESIGN §2); they count in SR like any
@@ -251,7 +253,7 @@ def _cluster(rng: np.random.Generator, radii: np.ndarray, center: np.ndarray) ->
 def group_swap(rng: np.random.Generator) -> Scenario:
     """Group swap: two groups (N in 4..30 split between them), each a random blob, their centres D = blob
     sizes + 4-8 m apart, swap places keeping their shape; half the draws put a disk obstacle (r 0.3-1.0 m)
-    between them (after the paper's group swap, Fig. 10, and Fan, Long et al.'s group scene)."""
+    between them (after the paper's group swap, Fig. 10)."""
     n = int(rng.integers(4, 31))
     ma = n // 2
     radii, vp = _robots(rng, n)
@@ -308,7 +310,7 @@ def formation_change(rng: np.random.Generator) -> Scenario:
 def random_obstacles(rng: np.random.Generator) -> Scenario:
     """Random obstacles: 3-12 disk obstacles (r 0.3-1.0 m, >= 1.2 m apart so the largest robot passes every
     gap) in the middle of a 10-14 m square, N in 2..24 robots with starts and goals in the square, start-goal
-    >= 4 m (after the SelComm random scene, paper Table 5, and Fan, Long et al.'s random-obstacle scene)."""
+    >= 4 m (after the SelComm random scene, paper Table 5)."""
     n = int(rng.integers(2, 25))
     half = rng.uniform(10.0, 14.0) / 2.0
     k = int(rng.integers(3, 13))
@@ -357,8 +359,7 @@ def walls_doorway(rng: np.random.Generator) -> Scenario:
 def corridor(rng: np.random.Generator) -> Scenario:
     """Corridor: two parallel walls of disks (r 0.3-0.45 m, 10 cm apart; see WALL_RADIUS) 6-12 m long with a
     clear width of 2.6-4.0 m; N in 2..12 robots start 0.5-4 m beyond either end and go to the far end, in the
-    lanes of the corridor (straight lines that stay inside it): two-way traffic in a corridor (Fan, Long et
-    al.'s corridor scene)."""
+    lanes of the corridor (straight lines that stay inside it): two-way traffic in a corridor."""
     n = int(rng.integers(2, 13))
     half_len, width = rng.uniform(3.0, 6.0), rng.uniform(2.6, 4.0)
     rw = rng.uniform(*WALL_RADIUS)
