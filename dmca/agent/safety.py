@@ -166,8 +166,12 @@ def _is_safe(
         wy = uy - vy
         if _segment_min2(px, py, wx, wy, t1) < need2:
             return False
-        if moving and t1 < h:
-            if _segment_min2(px + wx * t1, py + wy * t1, ux, uy, h - t1) < need2:
+        if moving:
+            if t1 < h and _segment_min2(px + wx * t1, py + wy * t1, ux, uy, h - t1) < need2:
+                return False
+            # Robots decide at the same time: the neighbour may brake this very step (as its own layer
+            # does), so this step must also be clear of it standing where it is.
+            if _segment_min2(px, py, -vx, -vy, t_move if t_move < dt else dt) < need2:
                 return False
     return True
 

@@ -12,8 +12,9 @@ overrides and ORCA hand-overs per 1000 decisions, and the issue's checks (CR = 0
 least the bare policy's and ORCA's - 0.02; at most 50 overrides per 1000 decisions on the circle and swap
 cells). Collisions that start inside the horizon at the first tick cannot be avoided by any layer; the
 report counts them apart (``first-tick``). Trials are the paper protocol's reported trials
-(``--first-trial``, default 0); the layer's defaults were chosen on other scenes (``bench``/NOTES: held-out
-mixed fleets on validation seeds), never on these.
+(``--first-trial``, default 0) and the general suite's report split; the layer's defaults were chosen on
+the suite's validation split, validation trials (300+) of the paper cells and scenes of our own, never on
+these.
 """
 
 from __future__ import annotations
@@ -30,6 +31,8 @@ from dmca.errors import UserError
 from dmca.evaluation.cli import run_meta, write_outputs
 from dmca.evaluation.grid import Grid, run_grid
 from dmca.evaluation.policies import parse_policies
+from dmca.evaluation.suite import run_suite, suite_markdown
+from dmca.sim_world.scenarios.general import FAMILIES as FAMILIES_GENERAL
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,8 @@ class Family:
     """Uses ``--random-trials`` (randomised layouts) rather than ``--trials``."""
     paper_cell: bool = False
     """A circle/swap cell: the override budget applies."""
+    suite: bool = False
+    """The general validation suite (``dmca eval --suite general``, report split), not a grid."""
 
 
 FAMILIES: tuple[Family, ...] = (
@@ -57,6 +62,7 @@ FAMILIES: tuple[Family, ...] = (
     Family("obstacle_swap", "obstacle_swap", (8,)),
     Family("parked_column", "parked_column", (6, 10, 17)),
     Family("formation", "formation", (9, 16)),
+    Family("general", "general", (), suite=True),
 )
 OVERRIDE_BUDGET = 50.0
 """Overrides per 1000 decisions the layer may make on the circle and swap cells (issue: at most 5 %)."""
@@ -64,9 +70,9 @@ SR_SLACK = 0.02
 """The layer's success rate may trail ORCA's by this much (issue target)."""
 
 
-def _pooled(rows: list[dict[str, Any]]) -> dict[str, float | None]:
-    """Agent-weighted means over a family's cells."""
-    w = [r["n_agents"] * r["trials"] for r in rows]
+def _pooled(rows: list[dict[str, Any]], suite: bool = False) -> dict[str, float | None]:
+    """Agent-weighted means over a family's cells (the suite: each of its families counts once)."""
+    w = [1.0 / len(rows) if suite else r["n_agents"] * r["trials"] for r in rows]
     tot = float(sum(w))
 
     def mean(key: str) -> float | None:
@@ -77,7 +83,8 @@ def _pooled(rows: list[dict[str, Any]]) -> dict[str, float | None]:
 
     pooled = {k: mean(k) for k in ("success_rate", "collision_rate", "stuck_rate", "timeout_rate",
                                    "overrides_per_1000", "fallbacks_per_1000")}
-    pooled["first_tick"] = float(sum(r.get("first_tick_collisions", 0) for r in rows)) / tot
+    pooled["first_tick"] = float(sum(r.get("first_tick_collisions", 0) / (r["n_agents"] * r["trials"]) * wi
+                                     for r, wi in zip(rows, w))) / tot
     return pooled
 
 
@@ -105,13 +112,13 @@ def summary_markdown(by_family: dict[str, list[dict[str, Any]]], learned: list[s
         rows = by_family.get(fam.name)
         if not rows:
             continue
-        orca = _pooled([r for r in rows if r["policy"] == "orca"])
+        orca = _pooled([r for r in rows if r["policy"] == "orca"], fam.suite)
         for pol in learned:
             bare = [r for r in rows if r["policy"] == pol]
             safe = [r for r in rows if r["policy"] == f"{pol}+safe"]
             if not bare or not safe:
                 continue
-            b, s = _pooled(bare), _pooled(safe)
+            b, s = _pooled(bare, fam.suite), _pooled(safe, fam.suite)
             fails = []
             if s["collision_rate"] - s["first_tick"] > 1e-12:
                 fails.append("CR")
@@ -129,6 +136,23 @@ def summary_markdown(by_family: dict[str, list[dict[str, Any]]], learned: list[s
                 f"{_f(s['fallbacks_per_1000'], '{:.1f}')} | {_f(s['first_tick'], '{:.3f}')} | "
                 f"{_f(orca['success_rate'])} | "
                 f"{'ok' if not fails else ', '.join(fails)} |")
+    suite_rows = by_family.get("general")
+    if suite_rows:
+        lines += ["", "## The general suite per family (report split)", "",
+                  "Success / collision rate per family of `dmca eval --suite general --split report`; the "
+                  "`general` line above is the mean over its families.", ""]
+        pols = [p for p in dict.fromkeys(r["policy"] for r in suite_rows)]
+        lines += ["| family | " + " | ".join(pols) + " |", "|---|" + "---:|" * len(pols)]
+        by = {(r["family"], r["policy"]): r for r in suite_rows}
+        for f in dict.fromkeys(r["family"] for r in suite_rows):
+            lines.append(f"| {f} | " + " | ".join(
+                f"{by[f, p]['success_rate']:.2f} / {by[f, p]['collision_rate']:.2f}" if (f, p) in by else "-"
+                for p in pols) + " |")
+            for p in pols:
+                r = by.get((f, p))
+                if r and p.endswith("+safe") and r["collision_rate"] * r["n_agents"] * r["trials"] > \
+                        r.get("first_tick_collisions", 0) + 1e-9:
+                    misses.append(f"general/{f} {p}: CR {r['collision_rate']:.3f}")
     lines += ["", "## Checks missed", ""]
     lines += [f"* {m}" for m in misses] or ["* none"]
     return "\n".join(lines) + "\n"
@@ -139,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", required=True, help="output folder (docs/results/safety)")
     ap.add_argument("--trials", type=int, default=20, help="trials per cell of fixed layouts (default 20)")
     ap.add_argument("--random-trials", type=int, default=20, help="trials per cell of randomised layouts (20)")
+    ap.add_argument("--general-trials", type=int, default=10, help="scenes per family of the general suite (10)")
     ap.add_argument("--first-trial", type=int, default=0, help="first trial id (default 0: the reported ones)")
     ap.add_argument("--families", default=",".join(f.name for f in FAMILIES), help="comma list of families")
     ap.add_argument("--policies", default="dmca,dmca-lc,ga3c", help="learned policies, each bare and +safe")
@@ -152,8 +177,8 @@ def main(argv: list[str] | None = None) -> int:
             raise UserError(f"unknown family {bad[0]!r}; choose from: {', '.join(known)}")
         learned = [t.strip() for t in args.policies.split(",") if t.strip()]
         specs = parse_policies(",".join([*(x for p in learned for x in (p, f"{p}+safe")), "orca"]))
-        if args.trials < 1 or args.random_trials < 1 or args.first_trial < 0:
-            raise UserError("--trials and --random-trials must be >= 1, --first-trial >= 0")
+        if min(args.trials, args.random_trials, args.general_trials) < 1 or args.first_trial < 0:
+            raise UserError("--trials, --random-trials and --general-trials must be >= 1, --first-trial >= 0")
     except UserError as e:
         print(f"safety_report: {e}", file=sys.stderr)
         return 2
@@ -163,6 +188,17 @@ def main(argv: list[str] | None = None) -> int:
     by_family: dict[str, list[dict[str, Any]]] = {}
     for name in names:
         fam = known[name]
+        if fam.suite:
+            trials = 2 if args.quick else args.general_trials
+            print(f"[safety] {name}: {len(FAMILIES_GENERAL)} families x {len(specs)} policies x {trials} scenes",
+                  file=sys.stderr, flush=True)
+            rows = [r.row for r in run_suite(specs, split="report", trials=trials)]
+            fdir = out / name
+            fdir.mkdir(parents=True, exist_ok=True)
+            (fdir / "results.json").write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
+            (fdir / "results.md").write_text(suite_markdown(rows, f"{command} (family {name})"), encoding="utf-8")
+            by_family[name] = rows
+            continue
         trials = 2 if args.quick else (args.random_trials if fam.random else args.trials)
         agents = fam.agents[:2] if args.quick else fam.agents
         grid = Grid(scenarios=[fam.scenario], agents=list(agents), radii=[fam.radius], policies=specs,

@@ -124,8 +124,9 @@ def run_family(family: str, spec: PolicySpec, policy: Policy, split: str, trials
     records = run_episodes(scens, policy, seed=seed, on_step=on_step)
     wall = time.perf_counter() - t0
     metrics = [trial_metrics(r) for r in records]
-    return FamilyResult(family, spec.label, family_row(family, spec, scens, metrics, seed, split, wall),
-                        metrics)
+    row = family_row(family, spec, scens, metrics, seed, split, wall)
+    row["first_tick_collisions"] = int(sum(int((r.collision_step == 1).sum()) for r in records))
+    return FamilyResult(family, spec.label, row, metrics)
 
 
 def run_suite(policies: list[PolicySpec], split: str = DEFAULT_SPLIT, trials: int = DEFAULT_TRIALS,
