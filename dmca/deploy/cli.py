@@ -28,6 +28,14 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """Bad arguments end in one line and exit code 2 (argparse's default prints the whole usage first)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def _available() -> dict[str, tuple[str, str]]:
     out = {}
     for name, (mod, text) in COMMANDS.items():
@@ -54,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"dmca: error: unknown command {name!r}; choose one of: {', '.join(cmds)}", file=sys.stderr)
         return 2
     module = importlib.import_module(cmds[name][0])
-    parser = argparse.ArgumentParser(prog=f"dmca {name}", description=cmds[name][1])
+    parser = OneLineParser(prog=f"dmca {name}", description=cmds[name][1])
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     try:

@@ -272,6 +272,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=10.0, help="realtime tick rate, Hz")
     p.add_argument("--deadline-ms", type=float, default=2000.0, help="lockstep command deadline, ms")
     p.add_argument(
+        "--cmd-timeout-ticks", type=int, default=2, metavar="K",
+        help="realtime: the world stops a robot whose latest command is more than K ticks old (default 2)",
+    )  # fmt: skip
+    p.add_argument(
         "--stagger-ms", type=float, default=None, metavar="MS",
         help="spread the robots' decisions over the first MS of each tick, robot i at i*MS/N "
         f"(default: realtime {STAGGER_FRACTION:g} of the period, lockstep 0)",
@@ -302,6 +306,14 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--agents must be >= 1")
     if args.rate <= 0:
         raise UserError(f"--rate must be > 0 Hz, got {args.rate:g}")
+    if args.max_steps is not None and args.max_steps < 1:
+        raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
+    if not args.deadline_ms > 0:
+        raise UserError(f"--deadline-ms must be > 0 ms, got {args.deadline_ms:g}")
+    if not args.query_timeout_ms > 0:
+        raise UserError(f"--query-timeout-ms must be > 0 ms, got {args.query_timeout_ms:g}")
+    if args.cmd_timeout_ticks < 1:
+        raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
     stagger = args.stagger_ms
     if stagger is None:
         stagger = STAGGER_FRACTION * 1e3 / args.rate if args.mode == "realtime" else 0.0
@@ -341,6 +353,8 @@ def run(args: argparse.Namespace) -> int:
             f"{args.rate:g}",
             "--deadline-ms",
             f"{args.deadline_ms:g}",
+            "--cmd-timeout-ticks",
+            str(args.cmd_timeout_ticks),
             "--startup-timeout",
             f"{args.startup_timeout:g}",
             "--progress-every",

@@ -8,7 +8,7 @@ Example (paper Table 2 baselines)::
 ``--scenario`` takes comma-separated built-in names (``dmca scenario list``) and/or scenario JSON files
 (for a file, ``--agents`` and ``--radius`` are ignored). ``--policies`` takes comma-separated policy specs
 (``orca``, ``bvc``, ``straight``, ``dmca``, ``dmca-lc``, ``ga3c``, a model path; learned ones optionally
-``+none``, ``+broadcast``, ``+distance:D``).
+``+none``, ``+broadcast``, ``+distance:D``; any policy ``+safe`` last, for the safety layer).
 
 ``--suite general`` runs the general validation suite instead of a grid (:mod:`dmca.evaluation.suite`)::
 
@@ -55,8 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of agent radii in metres, e.g. 0.2,0.5 (default: the scenario's)")
     p.add_argument("--policies", default="orca",
                    help="comma list of policies: orca, bvc, straight, dmca, dmca-lc, ga3c or a model path; "
-                        "learned ones take a link rule: dmca+none, dmca+broadcast, dmca+distance:6 "
-                        "(default: orca)")
+                        "learned ones take a link rule: dmca+none, dmca+broadcast, dmca+distance:6; any takes "
+                        "+safe last for the safety layer: dmca+safe, dmca+none+safe (default: orca)")
     p.add_argument("--trials", default=None,
                    help="trials per cell (default 20; the paper uses 20, 50 for random); with --suite, "
                         "scenes per family (default 10)")

@@ -9,7 +9,8 @@ Physics, sensing, collisions and metrics are the in-process :class:`~dmca.sim_wo
 2. Tick. Lockstep: publish ``sense`` for tick k to every live robot, wait for the ``cmd`` of tick k of every
    live active robot up to ``--deadline-ms``, integrate (a robot whose command missed the deadline stands
    still this tick; counted). Realtime: tick at ``--rate`` Hz and use each robot's latest command (a robot
-   whose command for this tick has not arrived is counted as a deadline miss and keeps its last command).
+   whose command for this tick has not arrived is counted as a deadline miss and keeps its last command, for
+   at most ``--cmd-timeout-ticks`` ticks: a robot whose commands stopped is stopped, counted as a watchdog stop).
 3. A robot whose token vanishes (its process died) stands still from then on, is still sensed by the others
    (as a robot that no longer answers), and is recorded ``lost``.
 4. At the end: query every robot's ``stats`` (served counts), cross-check the accounting, write
@@ -72,6 +73,12 @@ class WorldNode:
             raise UserError(f"--mode must be lockstep or realtime, got {args.mode!r}")
         if not args.rate > 0:
             raise UserError("--rate must be > 0")
+        if args.max_steps is not None and args.max_steps < 1:
+            raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
+        if args.mode == "lockstep" and not args.deadline_ms > 0:
+            raise UserError(f"--deadline-ms must be > 0 ms, got {args.deadline_ms:g}")
+        if getattr(args, "cmd_timeout_ticks", 2) < 1:
+            raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
         self.scenario = load_scenario_arg(args.scenario, args.agents, args.radius, args.trial)
         if args.max_steps is not None:
             self.scenario.max_steps = int(args.max_steps)
@@ -97,6 +104,8 @@ class WorldNode:
         self.misses: list[np.ndarray] = []
         self.late_cmds = 0
         self.world_overruns = 0
+        self.watchdog_stops = np.zeros(self.n, dtype=np.int64)
+        self.cmd_timeout_ticks = int(getattr(args, "cmd_timeout_ticks", 2))
         self._sense_sent_at: dict[int, float] = {}  # tick -> monotonic time its senses went out
         self.cmd_age_ms: list[float] = []  # sense sent -> command received, commands of the current tick
         self._stats_lock = threading.Lock()
@@ -308,8 +317,14 @@ class WorldNode:
             use = {}
             for i in np.flatnonzero(deciding):
                 c = fresh.get(int(i)) or self._latest_cmd.get(int(i))
-                if c is not None:
-                    use[int(i)] = c
+                if c is None:
+                    continue
+                if k - c.tick > self.cmd_timeout_ticks:
+                    # The robot's commands stopped (a frozen or cut-off process): stop it, as a ROS base
+                    # stops on its cmd_vel timeout, rather than drive its last command on blind.
+                    self.watchdog_stops[i] += 1
+                    continue
+                use[int(i)] = c
             return use, set(fresh)
 
     def _step(self, k: int, deciding: np.ndarray, cmds: dict[int, Any], fresh: set[int]) -> None:
@@ -414,6 +429,7 @@ class WorldNode:
             row["collision_step"] = int(rec.collision_step[i])
             row["lost_step"] = int(self.lost_step[i])
             row["path_length"] = float(tm.path_length[i])
+            row["watchdog_stops"] = int(self.watchdog_stops[i])
         dropped_agents: dict[str, int] = {}
         for st in self.acc.stats.values():
             for kind, c in st.dropped.items():
@@ -446,6 +462,8 @@ class WorldNode:
             "deadline_misses": int(self.acc.deadline_misses.sum()),
             "late_cmds": int(self.late_cmds),
             "world_overruns": int(self.world_overruns),
+            "watchdog_stops": int(self.watchdog_stops.sum()),
+            "cmd_timeout_ticks": self.cmd_timeout_ticks if self.args.mode == "realtime" else None,
             "agents_lost": len(lost),
             "lost_ids": sorted(lost),
             "decision_ms": dec,
@@ -661,6 +679,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=2000.0,
         help="lockstep: how long to wait for a tick's commands (default 2000)",
     )
+    p.add_argument(
+        "--cmd-timeout-ticks", type=int, default=2, metavar="K",
+        help="realtime: a robot whose latest command is more than K ticks old is stopped (the cmd_vel "
+        "timeout of a ROS base; default 2); counted as watchdog_stops",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output folder (summary.json, comm_cost.md, ...)")
     p.add_argument("--listen", action="append", default=[], metavar="EP", help="zenoh endpoint to listen on")
     p.add_argument(
