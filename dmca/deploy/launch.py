@@ -176,10 +176,18 @@ class Fleet:
     def children(self) -> list[subprocess.Popen[bytes]]:
         return ([self.world] if self.world else []) + list(self.agents.values()) + self.others
 
-    def stop_all(self, grace: float = 5.0) -> None:
+    def stop_all(self, grace: float = 5.0, world_first: bool = False) -> None:
         """SIGTERM every child's process group (world first), then SIGKILL what is left after ``grace``.
+        With ``world_first``, the world is given ``grace`` to write its outputs before the others are
+        signalled.
 
         Only groups whose leader has not been reaped yet are signalled (a reaped pid may be reused)."""
+        if world_first and self.world is not None and self.world.poll() is None:
+            _signal_group(self.world, signal.SIGTERM)
+            try:
+                self.world.wait(timeout=grace)
+            except subprocess.TimeoutExpired:
+                pass
         procs = [p for p in self.children() if p.poll() is None]
         for p in procs:
             _signal_group(p, signal.SIGTERM)
@@ -293,10 +301,47 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--startup-timeout", type=float, default=180.0, help="seconds to wait for the robots")
     p.add_argument("--progress-every", type=int, default=50, help="progress line every K ticks")
     p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL at shutdown")
+    p.add_argument(
+        "--force", action="store_true",
+        help=f"start even when the robots need more memory than this machine has available (about "
+        f"{AGENT_RSS_MB:g} MB each)",
+    )  # fmt: skip
 
 
 class _Terminated(Exception):
     pass
+
+
+AGENT_RSS_MB = 120.0
+"""Resident memory of one ``dmca agent --policy dmca`` process, MB (BENCHMARKS.md: 112-115 MB at N = 30)."""
+WORLD_RSS_MB = 300.0
+"""The world process and the launcher, MB (allowance)."""
+
+
+def available_memory_mb() -> float | None:
+    """MemAvailable of /proc/meminfo in MB (None where there is no such file)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return float(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return None
+
+
+def check_capacity(n: int, force: bool = False, available_mb: float | None = None) -> None:
+    """Refuse (UserError) a fleet of ``n`` local robot processes that would not fit in available memory."""
+    avail = available_memory_mb() if available_mb is None else available_mb
+    need = n * AGENT_RSS_MB + WORLD_RSS_MB
+    if avail is not None and need > avail and not force:
+        raise UserError(f"{n} robot processes need about {need / 1024:.1f} GB ({AGENT_RSS_MB:g} MB each) but "
+                        f"this machine has {avail / 1024:.1f} GB available; use at most "
+                        f"{max(int((avail - WORLD_RSS_MB) // AGENT_RSS_MB), 0)} agents, or --force")
+
+
+def _exit_text(rc: int) -> str:
+    return f"signal {signal.Signals(-rc).name}" if rc < 0 and -rc in signal.Signals._value2member_map_ else \
+        f"exit status {rc}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -319,11 +364,12 @@ def run(args: argparse.Namespace) -> int:
         stagger = STAGGER_FRACTION * 1e3 / args.rate if args.mode == "realtime" else 0.0
     if not 0.0 <= stagger < 10_000.0:
         raise UserError(f"--stagger-ms must be in [0, 10000), got {stagger:g}")
-    n = args.agents
-    if n is None:
-        from dmca.sim_world.world_node import load_scenario_arg
+    from dmca.sim_world.world_node import load_scenario_arg
 
-        n = load_scenario_arg(args.scenario, None, args.radius, args.trial).n_agents
+    # the whole scenario is checked here, before any process starts (the world would only find out after
+    # every agent had been spawned)
+    n = load_scenario_arg(args.scenario, args.agents, args.radius, args.trial).n_agents
+    check_capacity(n, force=args.force)
     model = args.model if args.model else (default_model() if args.policy == "dmca" else None)
     if args.policy == "dmca":
         from dmca.agent.onnx_policy import resolve_card
@@ -337,6 +383,8 @@ def run(args: argparse.Namespace) -> int:
     old = signal.signal(signal.SIGTERM, _term)
     fleet = Fleet(out, fleet=args.fleet)
     rc = 1
+    interrupted = False
+    started_at = time.time()
     try:
         wargs = [
             "--scenario",
@@ -390,13 +438,25 @@ def run(args: argparse.Namespace) -> int:
                         f"agent(s) {dead} exited during startup; see {fleet.logs}/agent_<id>.log"
                     ) from None
     except (KeyboardInterrupt, _Terminated):
-        print("[launch] interrupted: stopping every process", flush=True)
+        print("[launch] interrupted: stopping the world, then the robots", flush=True)
+        interrupted = True
         rc = 130
     finally:
-        fleet.stop_all(grace=args.grace)
+        # the world first, while its robots are still up: it reports the run interrupted with each robot's
+        # real state, rather than every robot lost
+        fleet.stop_all(grace=args.grace, world_first=True)
         signal.signal(signal.SIGTERM, old)
     summary_path = out / "summary.json"
-    if summary_path.is_file():
+    fresh = summary_path.is_file() and summary_path.stat().st_mtime >= started_at - 1.0
+    if not interrupted and rc != 0:
+        print(f"[launch] error: the world exited with {_exit_text(rc)}; see {fleet.logs / 'world.log'}",
+              file=sys.stderr, flush=True)
+        return 1
+    if summary_path.is_file() and not fresh:
+        print(f"[launch] no summary was written by this run ({summary_path} is an older run's); see "
+              f"{fleet.logs / 'world.log'}", file=sys.stderr, flush=True)
+        return rc or 1
+    if fresh:
         s = json.loads(summary_path.read_text())
         ttg = s.get("time_to_goal")
         print(
@@ -415,6 +475,8 @@ def run(args: argparse.Namespace) -> int:
                   f"overridden ({sf['overrides_per_1000']:.1f} per 1000), {sf['fallbacks']} by ORCA")
         print(f"[launch] {comm_cost_line(s)}")
         print(f"[launch] report: {out / 'comm_cost.md'}")
+        if s.get("interrupted"):
+            print("[launch] the run was interrupted: these are the numbers up to its last tick")
     elif rc == 0:
         rc = 1
     return rc
