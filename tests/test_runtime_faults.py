@@ -145,7 +145,7 @@ def test_missed_lockstep_deadline_stops_the_robot_that_tick(tmp_path: Path):
 ROGUE = r"""
 import signal, sys, threading, time
 import msgpack, zenoh
-from dmca.protocol import Cmd, encode
+from dmca.protocol import Cmd, Sense, encode
 from dmca.protocol.zenoh_config import local_config
 
 fleet, listen, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -178,6 +178,9 @@ try:
             # a well-formed cmd on another robot's key
             other = Cmd(id=(i + 1) % n, tick=0, action=0, speed=1.0, dpsi=0.0)
             s.put(f"dmca/{fleet}/agent/{i}/cmd", encode(other))
+            # a well-formed sense from the far future: accepted, it would latch the robot on that tick
+            forged = Sense(id=i, tick=10**6, time=1e5, pos=(0.0, 0.0), vel=(0.0, 0.0), heading=0.0, radius=0.5)
+            s.put(f"dmca/{fleet}/agent/{i}/sense", encode(forged))
         time.sleep(0.02)
 finally:
     print("rogue answered", answered[0], flush=True)

@@ -55,6 +55,9 @@ log = logging.getLogger("dmca.agent")
 POLICIES = ("dmca", "orca", "bvc", "straight")
 SENSING = ("world", "peers")
 DEFAULT_RADIUS = 0.5
+MAX_TICK_RATE = 1000.0
+"""Ticks per second no world sends faster than (lockstep over Zenoh runs at tens of ticks a second): a sense
+whose tick is further ahead of the last one than this rate allows is a forgery or a replay and is dropped."""
 
 
 @dataclass
@@ -242,6 +245,7 @@ class AgentNode:
         self._cond = threading.Condition()
         self._latest: Any = None
         self._latest_at = 0.0  # monotonic arrival time of self._latest
+        self._started_at = time.monotonic()
         self._mission: Any = None
         self._peers: set[int] = set()
         self._last_tick = -1
@@ -275,6 +279,13 @@ class AgentNode:
             return
         if s.id != self.id:
             self.drops.drop("sense", f"sense for robot {s.id} on robot {self.id}'s key")
+            return
+        with self._cond:
+            last_tick, last_at = (self._latest.tick, self._latest_at) if self._latest else (0, self._started_at)
+        limit = last_tick + 1 + int((time.monotonic() - last_at) * MAX_TICK_RATE)
+        if s.tick > limit:
+            self.drops.drop("sense", f"tick {s.tick} jumps ahead of what the world can have sent (last tick "
+                                     f"{last_tick}, at most {limit} now)")
             return
         self._tick_update(s.tick, s.heading)
         with self._cond:
