@@ -98,6 +98,43 @@ def test_sigkill_one_agent_mid_run(tmp_path: Path):
     )
 
 
+def test_a_restarted_robot_rejoins_within_the_grace(tmp_path: Path):
+    """A robot process killed and started again (a reboot, a router that came back) is out of touch, not lost:
+    the lockstep world holds the tick, gives the new process its mission, and the run goes on to the end."""
+    n, victim = 3, 1
+    fleet = Fleet(tmp_path, fleet="fault-rejoin", echo_world=False)
+    fleet.start_world(
+        ["--scenario", "circle", "--agents", str(n), "--out", str(tmp_path), "--mode", "lockstep", "--max-steps",
+         "200", "--progress-every", "1", "--startup-timeout", "120", "--deadline-ms", "10000",
+         "--lost-grace-s", "60"],
+    )  # fmt: skip
+    args = agent_args("orca", "none", None, QUERY_TIMEOUT_MS)
+    for i in range(n):
+        fleet.start_agent(i, args)
+    try:
+        t0 = time.monotonic()
+        while fleet.last_tick < 20:
+            assert time.monotonic() - t0 < 150, "run did not start: " + "\n".join(fleet.world_lines[-10:])
+            time.sleep(0.05)
+        os.kill(fleet.agents[victim].pid, signal.SIGKILL)
+        fleet.agents[victim].wait(timeout=10)
+        t0 = time.monotonic()
+        while not any(f"robot {victim} out of touch" in x for x in fleet.world_lines):
+            assert time.monotonic() - t0 < 30, "\n".join(fleet.world_lines[-10:])
+            time.sleep(0.05)
+        held = fleet.last_tick
+        time.sleep(1.0)
+        assert fleet.last_tick <= held + 1, "lockstep went on without the robot"
+        fleet.start_agent(victim, args)  # the same robot again, a new process
+    except BaseException:
+        fleet.stop_all()
+        raise
+    s = finish(fleet, killed=(victim,))
+    assert s["agents_lost"] == 0 and s["outcomes"][victim] != "lost", s["outcomes"]
+    assert s["reconnects"] == 1 and {a["id"]: a for a in s["per_agent"]}[victim]["reconnects"] == 1
+    assert s["success_rate"] == 1.0, s["outcomes"]  # it got its mission again and arrived
+
+
 def test_reply_after_the_timeout_is_a_failure(tmp_path: Path):
     n, slow = 6, 0
     fleet = start_fleet(tmp_path, "fault-late", n, "distance:6", max_steps=15,

@@ -284,6 +284,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="realtime: the world stops a robot whose latest command is more than K ticks old (default 2)",
     )  # fmt: skip
     p.add_argument(
+        "--lost-grace-s", type=float, default=2.0, metavar="S",
+        help="a robot out of touch is declared lost only if it is not back within S seconds (default 2)",
+    )  # fmt: skip
+    p.add_argument(
         "--stagger-ms", type=float, default=None, metavar="MS",
         help="spread the robots' decisions over the first MS of each tick, robot i at i*MS/N "
         f"(default: realtime {STAGGER_FRACTION:g} of the period, lockstep 0)",
@@ -359,6 +363,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--query-timeout-ms must be > 0 ms, got {args.query_timeout_ms:g}")
     if args.cmd_timeout_ticks < 1:
         raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
+    if not args.lost_grace_s >= 0:
+        raise UserError(f"--lost-grace-s must be >= 0 s, got {args.lost_grace_s:g}")
     stagger = args.stagger_ms
     if stagger is None:
         stagger = STAGGER_FRACTION * 1e3 / args.rate if args.mode == "realtime" else 0.0
@@ -403,6 +409,8 @@ def run(args: argparse.Namespace) -> int:
             f"{args.deadline_ms:g}",
             "--cmd-timeout-ticks",
             str(args.cmd_timeout_ticks),
+            "--lost-grace-s",
+            f"{args.lost_grace_s:g}",
             "--startup-timeout",
             f"{args.startup_timeout:g}",
             "--progress-every",

@@ -11,8 +11,10 @@ Physics, sensing, collisions and metrics are the in-process :class:`~dmca.sim_wo
    still this tick; counted). Realtime: tick at ``--rate`` Hz and use each robot's latest command (a robot
    whose command for this tick has not arrived is counted as a deadline miss and keeps its last command, for
    at most ``--cmd-timeout-ticks`` ticks: a robot whose commands stopped is stopped, counted as a watchdog stop).
-3. A robot whose token vanishes (its process died) stands still from then on, is still sensed by the others
-   (as a robot that no longer answers), and is recorded ``lost``.
+3. A robot whose token vanishes stands still, is still sensed by the others (as a robot that no longer
+   answers) and, unless its token is back within ``--lost-grace-s`` (then it gets its mission again and
+   goes on; counted as a reconnect), is recorded ``lost`` from the tick it vanished. Lockstep holds the tick
+   during the grace.
 4. At the end: query every robot's ``stats`` (served counts), cross-check the accounting, write
    ``summary.json``, ``comm_cost.md``, ``trajectories.npz`` and, if matplotlib is importable, plots.
 """
@@ -77,6 +79,8 @@ class WorldNode:
             raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
         if args.mode == "lockstep" and not args.deadline_ms > 0:
             raise UserError(f"--deadline-ms must be > 0 ms, got {args.deadline_ms:g}")
+        if not (math.isfinite(getattr(args, "lost_grace_s", 2.0)) and getattr(args, "lost_grace_s", 2.0) >= 0):
+            raise UserError(f"--lost-grace-s must be >= 0 s, got {args.lost_grace_s:g}")
         if getattr(args, "cmd_timeout_ticks", 2) < 1:
             raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
         self.scenario = load_scenario_arg(args.scenario, args.agents, args.radius, args.trial)
@@ -96,6 +100,12 @@ class WorldNode:
         self.ever_alive = np.zeros(self.n, dtype=bool)
         self.lost = np.zeros(self.n, dtype=bool)
         self.lost_step = np.full(self.n, -1, dtype=np.int64)
+        # A robot whose liveliness token vanished is out of touch for up to --lost-grace-s (a router restart,
+        # a reconnecting link, a restarted process) before it is declared lost.
+        self.gone_since = np.full(self.n, np.nan)
+        self.gone_tick = np.full(self.n, -1, dtype=np.int64)
+        self.reconnects = np.zeros(self.n, dtype=np.int64)
+        self.lost_grace_s = float(getattr(args, "lost_grace_s", 2.0))
         self.started = False
         self.stop = threading.Event()
         # Set by SIGINT/SIGTERM: a run whose agents die of the same signal still reports itself interrupted.
@@ -150,18 +160,53 @@ class WorldNode:
             return
         if not 0 <= rid < self.n:
             return
+        resend = False
         with self._cond:
             if sample.kind == zenoh.SampleKind.DELETE:
                 if self.alive[rid]:
                     self.alive[rid] = False
                     if self.started and not self.lost[rid]:
-                        self.lost[rid] = True
-                        self.lost_step[rid] = self.tick
-                        _say(f"[world] robot {rid} lost at tick {self.tick}", flush=True)
+                        self.gone_since[rid] = time.monotonic()
+                        self.gone_tick[rid] = self.tick
+                        _say(f"[world] robot {rid} out of touch at tick {self.tick} (lost if not back within "
+                             f"{self.lost_grace_s:g} s)", flush=True)
             elif not self.lost[rid]:
+                if self.started and not np.isnan(self.gone_since[rid]):
+                    self.gone_since[rid] = np.nan
+                    self.reconnects[rid] += 1
+                    resend = True
+                    _say(f"[world] robot {rid} back at tick {self.tick}", flush=True)
                 self.alive[rid] = True
                 self.ever_alive[rid] = True
             self._cond.notify_all()
+        if resend:  # a restarted robot process has no mission yet
+            try:
+                from dmca.protocol import encode
+
+                self.pubs_mission[rid].put(encode(self._mission(rid)))
+            except Exception as e:
+                log.debug("mission resend failed: %s", e)
+
+    def _expire_gone(self) -> None:
+        """Declare lost the robots out of touch for longer than the grace period."""
+        now = time.monotonic()
+        with self._cond:
+            for rid in np.flatnonzero(~np.isnan(self.gone_since)):
+                if now - self.gone_since[rid] >= self.lost_grace_s and not self.lost[rid]:
+                    self.lost[rid] = True
+                    self.lost_step[rid] = self.gone_tick[rid]
+                    self.gone_since[rid] = np.nan
+                    _say(f"[world] robot {rid} lost at tick {self.gone_tick[rid]}", flush=True)
+
+    def _wait_for_gone(self) -> None:
+        """Lockstep: hold the tick while a robot is out of touch (it is back, or lost, within the grace)."""
+        while not self.stop.is_set():
+            self._expire_gone()
+            with self._cond:
+                waiting = ~np.isnan(self.gone_since)
+                if not waiting.any():
+                    return
+                self._cond.wait(0.05)
 
     # -- stats -------------------------------------------------------------------------------------------
     def query_stats(self, ids: list[int], timeout_s: float = 1.0) -> dict[int, Any]:
@@ -371,6 +416,10 @@ class WorldNode:
         self.t_start = time.perf_counter()
         every = max(int(args.progress_every), 0)
         while not self._done() and not self.stop.is_set():
+            if args.mode == "lockstep":
+                self._wait_for_gone()
+            else:
+                self._expire_gone()
             k = self.engine.t
             with self._cond:
                 self.tick = k
@@ -430,6 +479,7 @@ class WorldNode:
             row["lost_step"] = int(self.lost_step[i])
             row["path_length"] = float(tm.path_length[i])
             row["watchdog_stops"] = int(self.watchdog_stops[i])
+            row["reconnects"] = int(self.reconnects[i])
         dropped_agents: dict[str, int] = {}
         for st in self.acc.stats.values():
             for kind, c in st.dropped.items():
@@ -465,6 +515,7 @@ class WorldNode:
             "watchdog_stops": int(self.watchdog_stops.sum()),
             "cmd_timeout_ticks": self.cmd_timeout_ticks if self.args.mode == "realtime" else None,
             "agents_lost": len(lost),
+            "reconnects": int(self.reconnects.sum()),
             "lost_ids": sorted(lost),
             "decision_ms": dec,
             "cmd_age_ms": latency_summary(self.cmd_age_ms),
@@ -679,6 +730,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=2000.0,
         help="lockstep: how long to wait for a tick's commands (default 2000)",
     )
+    p.add_argument(
+        "--lost-grace-s", type=float, default=2.0, metavar="S",
+        help="a robot whose liveliness token vanished is declared lost only if it is not back within S "
+        "seconds (a router restart, a reconnecting link, a restarted process; default 2)",
+    )  # fmt: skip
     p.add_argument(
         "--cmd-timeout-ticks", type=int, default=2, metavar="K",
         help="realtime: a robot whose latest command is more than K ticks old is stopped (the cmd_vel "
