@@ -287,8 +287,17 @@ class SafetyLayer:
             return speed, dpsi, how
         speed, dpsi = speed.copy(), dpsi.copy()
         sub = obs if bad.size == n else obs.take(bad)
-        o_speed, o_dpsi = self.orca_command(sub)
         pick = np.full(bad.size, NONE_SAFE, dtype=np.int64)
+        # ORCA's command per row of ``sub``, computed only for the rows that need it (row by row it is the
+        # same whatever the batch: no perturbation, no coupling between rows)
+        o_speed = np.zeros(bad.size)
+        o_dpsi = np.zeros(bad.size)
+
+        def orca_rows(rows: np.ndarray) -> Observation:
+            part = sub if rows.size == bad.size else sub.take(rows)
+            o_speed[rows], o_dpsi[rows] = self.orca_command(part)
+            return part
+
         hand = self.spec.handover
         if hand != "never":
             to_orca = np.ones(bad.size, dtype=bool)
@@ -296,14 +305,20 @@ class SafetyLayer:
                 nb_speed = np.hypot(sub.nb_vel[..., 0], sub.nb_vel[..., 1])
                 still = sub.nb_mask & (~sub.nb_is_agent | (nb_speed < _STOPPED_SPEED))
                 to_orca = ~self.is_safe(replace(sub, nb_mask=still), speed[bad], dpsi[bad])
-            pick[to_orca & self.is_safe(sub, o_speed, o_dpsi)] = ORCA
-        rest = pick == NONE_SAFE
-        if rest.any():
-            near = sub if rest.all() else sub.take(np.flatnonzero(rest))
+            rows = np.flatnonzero(to_orca)
+            if rows.size:
+                part = orca_rows(rows)
+                pick[rows[self.is_safe(part, o_speed[rows], o_dpsi[rows])]] = ORCA
+        rest = np.flatnonzero(pick == NONE_SAFE)
+        if rest.size:
+            near = sub if rest.size == bad.size else sub.take(rest)
             pick[rest] = self.nearest_safe_action(near, speed[bad][rest], dpsi[bad][rest])
         act = pick >= 0
         speed[bad[act]] = ACTIONS[pick[act], 0] * sub.v_pref[act]
         dpsi[bad[act]] = ACTIONS[pick[act], 1]
+        none_safe = np.flatnonzero(pick == NONE_SAFE)
+        if none_safe.size and (hand == "never" or not to_orca[none_safe].all()):
+            orca_rows(none_safe[~to_orca[none_safe]] if hand != "never" else none_safe)
         orca = ~act
         speed[bad[orca]] = o_speed[orca]
         dpsi[bad[orca]] = o_dpsi[orca]
