@@ -38,7 +38,8 @@ def safety_summary(results: Path, policy: str) -> dict:
         rows = [r for r in json.loads(p.read_text()) if r["policy"] == f"{policy}+safe"]
         if not rows:
             continue
-        w = [r["n_agents"] * r["trials"] for r in rows]
+        # agent-weighted over a grid's cells; the general suite counts each of its families once (its own mean)
+        w = [1.0 if p.parent.name == "general" else r["n_agents"] * r["trials"] for r in rows]
         fams[p.parent.name] = {k: round(sum(r[k] * x for r, x in zip(rows, w)) / sum(w), 4)
                                for k in ("success_rate", "collision_rate", "overrides_per_1000")}
     return {"source": f"{results / 'safety'} (python -m dmca.evaluation.safety_report)", "safety": "orca",
