@@ -178,9 +178,10 @@ def _is_safe(
 
 @njit(cache=True)
 def _check_kernel(
-    pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, goal: np.ndarray, nb_pos: np.ndarray,
-    nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray, speed: np.ndarray,
-    dpsi: np.ndarray, horizon: float, agent_horizon: float, margin: float, dt: float, tol: float, safe: np.ndarray,
+    pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, v_pref: np.ndarray, goal: np.ndarray,
+    nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray,
+    speed: np.ndarray, dpsi: np.ndarray, horizon: float, agent_horizon: float, margin: float, dt: float,
+    tol: float, safe: np.ndarray,
 ) -> None:  # fmt: skip
     for i in range(pos.shape[0]):
         safe[i] = _is_safe(i, speed[i], dpsi[i], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius, nb_mask,
@@ -226,6 +227,13 @@ def _f64(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float64)
 
 
+def _world(obs: Observation) -> tuple[np.ndarray, ...]:
+    """The observation's arrays in the kernels' order and types."""
+    return (_f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.v_pref), _f64(obs.goal),
+            _f64(obs.nb_pos), _f64(obs.nb_vel), _f64(obs.nb_radius), np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
+            np.ascontiguousarray(obs.nb_is_agent, dtype=np.bool_))
+
+
 def _per_robot(x: np.ndarray | float, n: int) -> np.ndarray:
     """(n,) float64 from an (n,) array or a scalar (np.broadcast_to costs ~10 µs a call at batch 1)."""
     a = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
@@ -248,10 +256,8 @@ class SafetyLayer:
         safe = np.empty(n, dtype=np.bool_)
         if n:
             _check_kernel(
-                _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.goal), _f64(obs.nb_pos),
-                _f64(obs.nb_vel), _f64(obs.nb_radius), np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
-                np.ascontiguousarray(obs.nb_is_agent, dtype=np.bool_), _per_robot(speed, n), _per_robot(dpsi, n),
-                self.spec.horizon, self.spec.agent_horizon, self.spec.margin, self.dt, GOAL_TOLERANCE, safe,
+                *_world(obs), _per_robot(speed, n), _per_robot(dpsi, n), self.spec.horizon, self.spec.agent_horizon,
+                self.spec.margin, self.dt, GOAL_TOLERANCE, safe,
             )  # fmt: skip
         return safe
 
@@ -261,12 +267,9 @@ class SafetyLayer:
         choice = np.empty(n, dtype=np.int64)
         if n:
             _nearest_kernel(
-                _f64(obs.pos), _f64(obs.heading), _f64(obs.radius), _f64(obs.v_pref), _f64(obs.goal),
-                _f64(obs.nb_pos), _f64(obs.nb_vel), _f64(obs.nb_radius),
-                np.ascontiguousarray(obs.nb_mask, dtype=np.bool_),
-                np.ascontiguousarray(obs.nb_is_agent, dtype=np.bool_), _per_robot(speed, n),
-                _per_robot(dpsi, n), _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon, self.spec.agent_horizon,
-                self.spec.margin, self.spec.speed_weight, self.dt, GOAL_TOLERANCE, choice,
+                *_world(obs), _per_robot(speed, n), _per_robot(dpsi, n), _ACTION_FRAC, _ACTION_DPSI,
+                self.spec.horizon, self.spec.agent_horizon, self.spec.margin, self.spec.speed_weight, self.dt,
+                GOAL_TOLERANCE, choice,
             )  # fmt: skip
         return choice
 

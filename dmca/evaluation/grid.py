@@ -194,9 +194,9 @@ class Grid:
                 c.trials(1, self.first_trial, self.jitter)
 
 
-def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial: int = 0,
-             progress: Progress | None = None, jitter: float = JITTER) -> CellResult:
-    scens = cell.trials(trials, first_trial, jitter)
+def run_scenes(scens: list[Scenario], policy: Policy, seed: int = 0, progress: Progress | None = None
+               ) -> tuple[list[EpisodeRecord], list[TrialMetrics], float]:
+    """The scenes as one batched engine run: their records, their metrics and the wall time (s)."""
     t0 = time.perf_counter()
     max_steps = max(s.max_steps for s in scens)
 
@@ -206,11 +206,21 @@ def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial
 
     records = run_episodes(scens, policy, seed=seed, on_step=on_step)
     wall = time.perf_counter() - t0
-    metrics = [trial_metrics(r) for r in records]
+    return records, [trial_metrics(r) for r in records], wall
+
+
+def first_tick_collisions(records: list[EpisodeRecord]) -> int:
+    """Agents that collided at the first step: before any decision could avoid it (starts inside the horizon)."""
+    return int(sum(int((r.collision_step == 1).sum()) for r in records))
+
+
+def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial: int = 0,
+             progress: Progress | None = None, jitter: float = JITTER) -> CellResult:
+    scens = cell.trials(trials, first_trial, jitter)
+    records, metrics, wall = run_scenes(scens, policy, seed, progress)
     row = make_row(cell, scens[0], metrics, seed, first_trial, wall)
     row["jitter"] = jitter
-    # collisions at the first step happen before any decision could avoid them (starts inside the horizon)
-    row["first_tick_collisions"] = int(sum(int((r.collision_step == 1).sum()) for r in records))
+    row["first_tick_collisions"] = first_tick_collisions(records)
     return CellResult(cell, row, metrics, records[0], wall)
 
 
@@ -247,4 +257,5 @@ def run_grid(grid: Grid, progress: bool = True, stream: TextIO | None = None) ->
     return out
 
 
-__all__ = ["Cell", "CellResult", "Grid", "Progress", "run_cell", "run_grid", "make_row", "is_scenario_file"]
+__all__ = ["Cell", "CellResult", "Grid", "Progress", "run_cell", "run_grid", "run_scenes", "first_tick_collisions",
+           "make_row", "is_scenario_file"]

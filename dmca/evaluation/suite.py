@@ -23,16 +23,15 @@ shorter one. The policy seed (``--seed``, default 0) is the same for every famil
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, replace
 from typing import Any, TextIO
 
 from dmca.agent.policy import Policy
 from dmca.errors import UserError
-from dmca.evaluation.grid import Cell, Progress, make_row
+from dmca.evaluation.grid import Cell, Progress, first_tick_collisions, make_row, run_scenes
 from dmca.evaluation.policies import PolicySpec, make_policy
 from dmca.sim_world.engine import run_episodes
-from dmca.sim_world.metrics import TrialMetrics, trial_metrics
+from dmca.sim_world.metrics import TrialMetrics
 from dmca.sim_world.scenario import Scenario
 from dmca.sim_world.scenarios.general import FAMILIES, TRAINING_SEEDS, get_family, scene
 
@@ -114,18 +113,9 @@ def run_family(family: str, spec: PolicySpec, policy: Policy, split: str, trials
                progress: Progress | None = None) -> FamilyResult:
     """One (family, policy): the family's ``trials`` scenes of ``split`` as one batched engine run."""
     scens = suite_scenes(family, split, trials)
-    max_steps = max(s.max_steps for s in scens)
-    t0 = time.perf_counter()
-
-    def on_step(engine: Any) -> None:
-        if progress is not None:
-            progress.step(engine.t, max_steps)
-
-    records = run_episodes(scens, policy, seed=seed, on_step=on_step)
-    wall = time.perf_counter() - t0
-    metrics = [trial_metrics(r) for r in records]
+    records, metrics, wall = run_scenes(scens, policy, seed, progress)
     row = family_row(family, spec, scens, metrics, seed, split, wall)
-    row["first_tick_collisions"] = int(sum(int((r.collision_step == 1).sum()) for r in records))
+    row["first_tick_collisions"] = first_tick_collisions(records)
     return FamilyResult(family, spec.label, row, metrics)
 
 
