@@ -222,6 +222,13 @@ def test_shipped_configs_load(path):
     ('teacher_checkpoint = "x.pt"\n', "teacher_checkpoint teaches in the skill phase only"),
     ('teacher_steps = 10\ninit_checkpoint = "x.pt"\ncurriculum = "stage35"\naux_bc_scenarios = ["swap"]\n'
      'teacher_checkpoint = "no-such.pt"\n', "'no-such.pt' is not a file"),
+    ("threads = 0\n", "threads must be >= 1"),
+    ("lr = nan\n", "lr must be a finite number"),
+    ("lr = 0.0\n", "lr must be > 0"),
+    ("episodes_per_iter = 0\n", "episodes_per_iter must be >= 1"),
+    ("iterations = -5\n", "iterations must be >= 0"),
+    ("wall_time_h = -1.0\n", "wall_time_h must be > 0"),
+    ("wall_time_h = inf\n", "wall_time_h must be a finite number"),
 ])
 def test_inconsistent_settings_are_refused(tmp_path, text, message):
     bad = tmp_path / "bad.toml"

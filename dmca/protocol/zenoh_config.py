@@ -279,8 +279,9 @@ def config_from_profile(name_or_file: str | os.PathLike[str], **kw: Any) -> zeno
         raise ValueError(f"config file {path}: unsupported overrides {sorted(unknown)}")
     try:
         conf = zenoh.Config.from_file(str(path))
-    except Exception as e:  # zenoh.ZError: syntax error, unknown key, ...
-        raise ValueError(f"bad zenoh config file {path}: {e}") from None
+    except Exception as e:  # zenoh.ZError: syntax error, unknown key, ... (its text runs over several lines)
+        what = " ".join(str(e).split())[:300]
+        raise ValueError(f"bad zenoh config file {path}: {what}") from None
     return _apply(
         conf,
         listen=_endpoints("listen", kw.get("listen")),

@@ -18,6 +18,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import json
 
+    from dmca.training import require_torch
+
+    require_torch("dmca train")
     from dmca.training.config import TrainConfig
 
     cfg = TrainConfig.load(args.config) if args.config else TrainConfig()

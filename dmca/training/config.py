@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -14,6 +15,14 @@ from dmca.errors import UserError
 COLUMN_TEACHERS = {"column_end": "nearer", "column_right": "right", "column_left": "left"}
 """aux_bc_teacher names of the parked column's teacher and the end each sends a trapped robot round
 (training/column_teacher.py, ENDS)."""
+
+
+LOWER_BOUNDS: dict[str, tuple[float, bool]] = {
+    "threads": (1, False), "wall_time_h": (0.0, True), "iterations": (0, False), "episodes_per_iter": (1, False),
+    "lr": (0.0, True), "bc_lr": (0.0, True), "teacher_lr": (0.0, True), "bc_episodes": (0, False),
+    "bc_epochs": (0, False), "bc_rounds": (1, False), "checkpoint_every": (1, False), "lambda_comm": (0.0, False),
+}
+"""Settings that a number out of range would break (or silently disable): (bound, strict)."""
 
 
 @dataclass
@@ -186,6 +195,13 @@ class TrainConfig:
                 data[key] = value
             if not isinstance(value, want) or (want is int and isinstance(value, bool)):
                 raise UserError(f"config {p}: {key} must be {want.__name__}, got {value!r}")
+        for key, value in data.items():
+            if isinstance(value, float) and not math.isfinite(value):
+                raise UserError(f"config {p}: {key} must be a finite number, got {value!r}")
+        for key, (lo, strict) in LOWER_BOUNDS.items():
+            value = data.get(key)
+            if value is not None and (value <= lo if strict else value < lo):
+                raise UserError(f"config {p}: {key} must be {'>' if strict else '>='} {lo:g}, got {value!r}")
         cfg = TrainConfig(**data)
         from dmca.training.curriculum import CURRICULA
 

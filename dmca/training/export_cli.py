@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from dmca.errors import UserError
+from dmca.training import require_torch
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -61,6 +62,7 @@ def _card_extra_from_metadata(meta: dict[str, Any]) -> dict[str, Any]:
 
 
 def run(args: argparse.Namespace) -> int:
+    require_torch("dmca export")
     import torch
 
     from dmca.training.export import export_onnx
