@@ -51,7 +51,7 @@ from dmca.errors import UserError
 
 log = logging.getLogger("dmca.agent")
 
-POLICIES = ("dmca", "orca", "bvc", "straight")
+POLICIES = ("dmca", "orca", "bvc", "straight", "ga3c-cadrl")
 SENSING = ("world", "peers")
 DEFAULT_RADIUS = 0.5
 
@@ -123,6 +123,10 @@ def make_policy(cfg: NodeConfig) -> tuple[Policy, str]:
         from dmca.agent.straight import StraightPolicy
 
         policy = StraightPolicy()
+    elif name == "ga3c-cadrl":
+        from dmca.agent.ga3c_cadrl import Ga3cCadrlPolicy
+
+        policy = Ga3cCadrlPolicy(threads=cfg.threads)
     else:
         raise UserError(f"unknown policy {name!r}; choose one of: {', '.join(POLICIES)}")
     if cfg.comm not in ("none", "learned"):

@@ -257,7 +257,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", type=float, default=None, help="robot radius, m")
     p.add_argument("--trial", type=int, default=0, help="trial (start jitter seed)")
     p.add_argument("--max-steps", type=int, default=None, help="episode limit in steps")
-    p.add_argument("--policy", default="dmca", choices=("dmca", "orca", "bvc", "straight"))
+    p.add_argument("--policy", default="dmca", choices=("dmca", "orca", "bvc", "straight", "ga3c-cadrl"))
     p.add_argument("--comm", default="learned", help="learned | none | broadcast | distance:D")
     p.add_argument(
         "--model", default=None, help="model name or path (default: dmca if shipped, else untrained)"

@@ -25,6 +25,9 @@ MODEL_BASED: dict[str, tuple[str, str]] = {
     "orca": ("dmca.agent.orca", "OrcaPolicy"),
     "bvc": ("dmca.agent.bvc", "BvcPolicy"),
     "straight": ("dmca.agent.straight", "StraightPolicy"),
+    # The published GA3C-CADRL network (models/ga3c-cadrl.onnx): learned elsewhere, but it takes no link rule
+    # and no model argument, so it is built like the planners above.
+    "ga3c-cadrl": ("dmca.agent.ga3c_cadrl", "Ga3cCadrlPolicy"),
 }
 LEARNED = ("dmca", "dmca-lc", "ga3c")
 ONNX_POLICY = ("dmca.agent.onnx_policy", "OnnxDmcaPolicy")
