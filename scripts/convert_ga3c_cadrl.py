@@ -11,14 +11,15 @@ Source: MIT-ACL gym-collision-avoidance 0.0.3 (PyPI, MIT licence), the checkpoin
 (Everett, Chen, How, "Motion Planning Among Dynamic, Decision-Making Agents with Deep Reinforcement
 Learning", IROS 2018). The TF graph (read from the checkpoint's ``.meta``) is::
 
-    X (B, 138) -> (X - mean) / std;  n = int(X[:, 0])  (raw, not normalised)
+    X (B, 138) -> Xn = (X - mean) / std;  n = int(X[:, 0])  (raw, not normalised)
     host = Xn[:, 1:5];  others = Xn[:, 5:].reshape(B, 19, 7)
     h = LSTM(64, forget_bias 1.0, gates i j f o)(others, sequence_length=n).h   (zeros when n = 0)
     z = relu(W3 relu(W2 relu(W1 [host, h])))  (68 -> 256 -> 256 -> 256)
     logits = Wp z (11),  value = Wv z (1)
 
 The ONNX graph takes the very same 138-vector (input ``x``), so the runtime feeds what the original network was
-fed. Outputs: ``logits`` (B, 11), ``probs`` (B, 11), ``value`` (B,).
+fed; the normalisation is folded into the LSTM's input weights and the first layer. Outputs: ``logits``
+(B, 11), ``probs`` (B, 11), ``value`` (B,).
 
 It also runs the package's own simulator on the given scenario files (our JSON format, as
 ``/work/shared/tools/ga3c_peer`` does) and records, at sampled steps, each deciding agent's raw world state, the
@@ -99,12 +100,23 @@ def build_onnx(w: dict[str, np.ndarray]):  # -> onnx.ModelProto
     gi, gj, gf, go = (slice(g * H, (g + 1) * H) for g in range(4))
     b[gf] += w["forget_bias"]  # TF's LSTMCell adds forget_bias to the f gate at run time; fold it in
     order = [gi, go, gf, gj]  # ONNX LSTM gate order i, o, f, c
-    W = np.concatenate([k[:7, s].T for s in order], axis=0)[None]  # (1, 4H, 7)
+    # The graph's normalisation (x - mean) / std, folded into the first layers: W ((o - m) / s) = (W / s) o - W (m / s).
+    # Exact up to float rounding; the rows k >= n that TF also normalises are never read (sequence length n).
+    mean, std = w["mean"].astype(np.float64), w["std"].astype(np.float64)
+    m_h, s_h = mean[1:5], std[1:5]
+    m_o, s_o = mean[5:12], std[5:12]
+    assert np.allclose(mean[5:].reshape(MAX_OTHERS, 7), m_o) and np.allclose(std[5:].reshape(MAX_OTHERS, 7), s_o)
+    k_in = k[:7].astype(np.float64)
+    b = b.astype(np.float64) - (m_o / s_o) @ k_in
+    k_in = k_in / s_o[:, None]
+    W = np.concatenate([k_in[:, s].T for s in order], axis=0)[None].astype(f32)  # (1, 4H, 7)
     R = np.concatenate([k[7:, s].T for s in order], axis=0)[None]  # (1, 4H, H)
-    B = np.concatenate([np.concatenate([b[s] for s in order]), np.zeros(4 * H, f32)])[None]  # (1, 8H)
+    B = np.concatenate([np.concatenate([b[s] for s in order]), np.zeros(4 * H)])[None].astype(f32)  # (1, 8H)
+    w1 = w["layer1/kernel"].astype(np.float64)
+    b1 = w["layer1/bias"].astype(np.float64) - (m_h / s_h) @ w1[:4]
+    w1[:4] /= s_h[:, None]
     inits = {
-        "mean": w["mean"], "std": w["std"], "W": W, "R": R, "B": B,
-        "W1": w["layer1/kernel"].astype(f32), "b1": w["layer1/bias"].astype(f32),
+        "W": W, "R": R, "B": B, "W1": w1.astype(f32), "b1": b1.astype(f32),
         "W2": w["layer2/kernel"].astype(f32), "b2": w["layer2/bias"].astype(f32),
         "W3": w["fullyconnected1/kernel"].astype(f32), "b3": w["fullyconnected1/bias"].astype(f32),
         "Wp": w["logits_p/kernel"].astype(f32), "bp": w["logits_p/bias"].astype(f32),
@@ -112,25 +124,22 @@ def build_onnx(w: dict[str, np.ndarray]):  # -> onnx.ModelProto
         "s0": np.array([0], np.int64), "s1": np.array([1], np.int64), "s5": np.array([5], np.int64),
         "s138": np.array([138], np.int64), "ax1": np.array([1], np.int64), "ax0": np.array([0], np.int64),
         "shape_others": np.array([-1, MAX_OTHERS, 7], np.int64),
-        "one_i": np.array(1, np.int32), "max_i": np.array(MAX_OTHERS, np.int32), "zero_f": np.array(0.0, f32),
+        "one_i": np.array(1, np.int32), "max_i": np.array(MAX_OTHERS, np.int32), "one_f": np.array(1.0, f32),
     }
     n = helper.make_node
     nodes = [
-        n("Sub", ["x", "mean"], ["xc"]), n("Div", ["xc", "std"], ["xn"]),
         # sequence length: the raw count in x[:, 0], as TF's Cast (truncation); clipped to [1, 19] for ONNX's
-        # LSTM, and the state zeroed where the count was 0 (TF's dynamic_rnn keeps its zero initial state)
-        n("Slice", ["x", "s0", "s1", "ax1"], ["n_f"]), n("Squeeze", ["n_f", "ax1"], ["n_f1"]),
-        n("Cast", ["n_f1"], ["n_i"], to=TensorProto.INT32),
+        # LSTM, and the state zeroed where the count is 0 (TF's dynamic_rnn keeps its zero initial state):
+        # min(n, 1) is 0 or 1 for a count n >= 0
+        n("Slice", ["x", "s0", "s1", "ax1"], ["n_f"]), n("Min", ["n_f", "one_f"], ["has"]),
+        n("Squeeze", ["n_f", "ax1"], ["n_f1"]), n("Cast", ["n_f1"], ["n_i"], to=TensorProto.INT32),
         n("Clip", ["n_i", "one_i", "max_i"], ["seq"]),
-        n("Cast", ["n_i"], ["n_if"], to=TensorProto.FLOAT),
-        n("Greater", ["n_if", "zero_f"], ["has"]), n("Cast", ["has"], ["has_f"], to=TensorProto.FLOAT),
-        n("Unsqueeze", ["has_f", "ax1"], ["has_f2"]),
-        n("Slice", ["xn", "s1", "s5", "ax1"], ["host"]),
-        n("Slice", ["xn", "s5", "s138", "ax1"], ["oth"]),
+        n("Slice", ["x", "s1", "s5", "ax1"], ["host"]),
+        n("Slice", ["x", "s5", "s138", "ax1"], ["oth"]),
         n("Reshape", ["oth", "shape_others"], ["oth3"]),
         n("Transpose", ["oth3"], ["oth_t"], perm=[1, 0, 2]),  # (19, B, 7)
         n("LSTM", ["oth_t", "W", "R", "B", "seq"], ["", "Y_h"], hidden_size=H, direction="forward"),
-        n("Squeeze", ["Y_h", "ax0"], ["h_raw"]), n("Mul", ["h_raw", "has_f2"], ["h"]),
+        n("Squeeze", ["Y_h", "ax0"], ["h_raw"]), n("Mul", ["h_raw", "has"], ["h"]),
         n("Concat", ["host", "h"], ["z0"], axis=1),
         n("Gemm", ["z0", "W1", "b1"], ["a1"]), n("Relu", ["a1"], ["z1"]),
         n("Gemm", ["z1", "W2", "b2"], ["a2"]), n("Relu", ["a2"], ["z2"]),
@@ -305,7 +314,8 @@ def main() -> int:
             "x[5+7k:12+7k], k >= n": "zeros",
             "order": "the 19 nearest by (round(gap, 2), p_orthogonal), then fed farthest first, closest last: "
                      "sorted by (-round(gap, 2), p_orthogonal) (OtherAgentsStatesSensor, closest_last)",
-            "normalisation": "inside the graph: (x - mean) / std, mean/std from the checkpoint",
+            "normalisation": "inside the graph: (x - mean) / std with the checkpoint's constants, folded into the "
+                             "LSTM input weights and layer1",
             "sensing": "gym-collision-avoidance evaluation: all agents (SENSING_HORIZON inf), at most 19",
         },
         "actions": {"count": 11, "table": [[float(a), float(b)] for a, b in actions],

@@ -65,34 +65,40 @@ def ga3c_observation(obs: Observation, max_others: int = MAX_OTHERS) -> np.ndarr
     to_goal = obs.goal - obs.pos
     dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
     # Agent.get_ref: the unit vector to the goal, or the raw (tiny) difference at the goal itself
-    safe = np.where(dist > 1e-8, dist, 1.0)
-    prll = np.where((dist > 1e-8)[:, None], to_goal / safe[:, None], to_goal)
-    orth = np.stack([-prll[:, 1], prll[:, 0]], axis=1)
+    prll = to_goal / np.where(dist > 1e-8, dist, 1.0)[:, None]
     x[:, 1] = dist
     x[:, 2] = _wrap_gym(obs.heading - np.arctan2(prll[:, 1], prll[:, 0]))
     x[:, 3] = obs.v_pref
     x[:, 4] = obs.radius
     if A == 0 or K == 0:
         return x
-    rel = obs.nb_pos - obs.pos[:, None, :]
-    p_par = np.einsum("akd,ad->ak", rel, prll)
-    p_orth = np.einsum("akd,ad->ak", rel, orth)
-    v_par = np.einsum("akd,ad->ak", obs.nb_vel, prll)
-    v_orth = np.einsum("akd,ad->ak", obs.nb_vel, orth)
-    combined = obs.radius[:, None] + obs.nb_radius
-    gap = np.hypot(rel[..., 0], rel[..., 1]) - combined
+    # Ego-frame projections as complex products: (a + ib) * conj(prll) = (a.prll) + i (a.orth), orth = prll
+    # rotated by +90 degrees (Agent.get_ref)
+    to_ego = (prll[:, 0] - 1j * prll[:, 1])[:, None]
+    rel = (obs.nb_pos - obs.pos[:, None, :]).view(np.complex128)[..., 0]
+    p = rel * to_ego
+    v = np.ascontiguousarray(obs.nb_vel, dtype=np.float64).view(np.complex128)[..., 0] * to_ego
+    feats = np.empty((A, K, 7))
+    feats[..., 0] = p.real
+    feats[..., 1] = p.imag
+    feats[..., 2] = v.real
+    feats[..., 3] = v.imag
+    feats[..., 4] = obs.nb_radius
+    feats[..., 5] = obs.radius[:, None] + obs.nb_radius
+    feats[..., 6] = np.abs(rel) - feats[..., 5]
+    gap = np.round(feats[..., 6], GAP_DECIMALS)
+    lateral = feats[..., 1]
     mask = obs.nb_mask
-    key = np.where(mask, np.round(gap, GAP_DECIMALS), np.inf)
-    # the max_others nearest by (rounded gap, p_orth); stable, like Python's sorted
-    nearest = np.lexsort((np.where(mask, p_orth, np.inf), key), axis=-1)[:, :max_others]
     rows = np.arange(A)[:, None]
-    k_sel = key[rows, nearest]
-    valid = np.isfinite(k_sel)
+    if K > max_others:
+        # the max_others nearest by (rounded gap, p_orth); stable, like Python's sorted
+        nearest = np.lexsort((lateral, np.where(mask, gap, np.inf)), axis=-1)[:, :max_others]
+        feats, gap, mask = feats[rows, nearest], gap[rows, nearest], mask[rows, nearest]
+        lateral = feats[..., 1]
     # then closest last: by (-rounded gap, p_orth), padding at the end
-    order = np.lexsort((np.where(valid, p_orth[rows, nearest], np.inf), np.where(valid, -k_sel, np.inf)), axis=-1)
-    idx = nearest[rows, order]
-    valid = valid[rows, order]
-    feats = np.stack([p_par, p_orth, v_par, v_orth, obs.nb_radius, combined, gap], axis=-1)[rows, idx]
+    order = np.lexsort((lateral, np.where(mask, -gap, np.inf)), axis=-1)
+    feats = feats[rows, order]
+    valid = mask[rows, order]
     feats[~valid] = 0.0
     m = feats.shape[1]
     x[:, 0] = valid.sum(axis=1)
