@@ -24,7 +24,7 @@ fed; the normalisation is folded into the LSTM's input weights and the first lay
 It also runs the package's own simulator on the given scenario files (our JSON format, as
 ``/work/shared/tools/ga3c_peer`` does) and records, at sampled steps, each deciding agent's raw world state, the
 observation vector the package built from it and the original network's action probabilities:
-``tests/data/ga3c_cadrl_states.npz``. The tests check our feature builder and the ONNX policy against it.
+``tests/data/ga3c_cadrl/states.npz``. The tests check our feature builder and the ONNX policy against it.
 """
 
 from __future__ import annotations
@@ -243,7 +243,7 @@ def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("scenarios", nargs="*", type=Path, help="scenario JSON files to record states on")
     p.add_argument("--out", type=Path, default=ROOT / "models" / "ga3c-cadrl.onnx")
-    p.add_argument("--states", type=Path, default=ROOT / "tests" / "data" / "ga3c_cadrl_states.npz")
+    p.add_argument("--states", type=Path, default=ROOT / "tests" / "data" / "ga3c_cadrl" / "states.npz")
     p.add_argument("--every", type=int, default=10, help="record every K steps")
     p.add_argument("--per-step", type=int, default=2, help="agents recorded per recorded step")
     args = p.parse_args()

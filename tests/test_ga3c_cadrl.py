@@ -19,7 +19,7 @@ from dmca.sim_world.engine import run_episodes
 from dmca.sim_world.metrics import agent_outcomes
 from dmca.sim_world.scenarios import build
 
-DATA = Path(__file__).resolve().parent / "data" / "ga3c_cadrl_states.npz"
+DATA = Path(__file__).resolve().parent / "data" / "ga3c_cadrl"
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +29,7 @@ def policy() -> Ga3cCadrlPolicy:
 
 @pytest.fixture(scope="module")
 def states() -> dict[str, np.ndarray]:
-    with np.load(DATA, allow_pickle=False) as d:
+    with np.load(DATA / "states.npz", allow_pickle=False) as d:
         return {k: d[k] for k in d.files}
 
 
@@ -223,3 +223,21 @@ def test_dmca_eval_runs_ga3c_cadrl(tmp_path: Path) -> None:
                           "ga3c-cadrl+none", "--out", str(tmp_path / "bad")], cwd=root, capture_output=True,
                          text=True, timeout=120)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("name", ["circle_r0.5_n10", "random_n10_layout0"])
+def test_engine_reproduces_the_package_simulator_trajectory(policy, name) -> None:
+    """Exact layouts (no jitter), the package's sensing (every agent, at most 19): our engine with the converted
+    network retraces gym-collision-avoidance's own run with the TF network (recorded by
+    scripts/ga3c_cadrl_trajectories.py) to float32 precision, every agent, every step."""
+    from dmca.sim_world.scenario_io import load_scenario
+    from dmca.sim_world.sensing import SensingSpec
+
+    with np.load(DATA / "peer_trajectories.npz") as d:
+        theirs, goal = d[f"{name}/pos"], d[f"{name}/goal"]
+    rec = run_episodes([load_scenario(DATA / f"{name}.json")], policy, seed=0,
+                       sensing=SensingSpec(radius=1000.0, max_neighbors=MAX_OTHERS))[0]
+    mine = np.asarray(rec.positions)
+    assert mine.shape == theirs.shape  # the same number of steps: the last agent arrives at the same step
+    assert np.abs(mine - theirs).max() < 1e-4
+    assert np.array_equal(rec.goal_step >= 0, goal)
