@@ -241,3 +241,17 @@ def test_engine_reproduces_the_package_simulator_trajectory(policy, name) -> Non
     assert mine.shape == theirs.shape  # the same number of steps: the last agent arrives at the same step
     assert np.abs(mine - theirs).max() < 1e-4
     assert np.array_equal(rec.goal_step >= 0, goal)
+
+
+def test_launch_and_agent_accept_the_policy() -> None:
+    import argparse
+
+    from dmca.agent import node
+    from dmca.deploy import launch
+
+    p = argparse.ArgumentParser()
+    launch.add_arguments(p)
+    assert p.parse_args(["--policy", "ga3c-cadrl", "--comm", "none", "--out", "x"]).policy == "ga3c-cadrl"
+    q = argparse.ArgumentParser()
+    node.add_arguments(q)
+    assert q.parse_args(["--id", "0", "--policy", "ga3c-cadrl"]).policy == "ga3c-cadrl"
