@@ -35,6 +35,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -88,7 +89,7 @@ def read_weights(ckpt: Path) -> dict[str, np.ndarray]:
     return w
 
 
-def build_onnx(w: dict[str, np.ndarray]):  # -> onnx.ModelProto
+def build_onnx(w: dict[str, np.ndarray]) -> Any:  # onnx.ModelProto (onnx is not a runtime dependency)
     """The ONNX graph of the network, weights as initialisers (float32)."""
     import onnx
     from onnx import TensorProto, helper, numpy_helper
