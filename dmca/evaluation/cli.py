@@ -38,7 +38,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--radius", default=None,
                    help="comma list of agent radii in metres, e.g. 0.2,0.5 (default: the scenario's)")
     p.add_argument("--policies", default="orca",
-                   help="comma list of policies: orca, bvc, straight, ga3c-cadrl, dmca, dmca-lc, ga3c or a model path; "
+                   help="comma list of policies: orca, bvc, straight, dmca, dmca-lc, ga3c or a model path; "
                         "learned ones take a link rule: dmca+none, dmca+broadcast, dmca+distance:6 "
                         "(default: orca)")
     p.add_argument("--trials", default="20",
