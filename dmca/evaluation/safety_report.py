@@ -64,6 +64,8 @@ FAMILIES: tuple[Family, ...] = (
     Family("formation", "formation", (9, 16)),
     Family("general", "general", (), suite=True),
 )
+DEFAULT_POLICIES = "dmca,dmca-lc,ga3c,ga3c-cadrl"
+"""Learned policies of the report, each bare and with ``+safe``."""
 OVERRIDE_BUDGET = 50.0
 """Overrides per 1000 decisions the layer may make on the circle and swap cells (issue: at most 5 %)."""
 SR_SLACK = 0.02
@@ -166,7 +168,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--general-trials", type=int, default=10, help="scenes per family of the general suite (10)")
     ap.add_argument("--first-trial", type=int, default=0, help="first trial id (default 0: the reported ones)")
     ap.add_argument("--families", default=",".join(f.name for f in FAMILIES), help="comma list of families")
-    ap.add_argument("--policies", default="dmca,dmca-lc,ga3c", help="learned policies, each bare and +safe")
+    ap.add_argument("--policies", default=DEFAULT_POLICIES,
+                    help="learned policies, each bare and +safe (rows of other policies already in OUT are kept)")
     ap.add_argument("--quick", action="store_true", help="2 trials, smallest two N per family (a smoke test)")
     args = ap.parse_args(argv)
     try:
@@ -195,6 +198,10 @@ def main(argv: list[str] | None = None) -> int:
             rows = [r.row for r in run_suite(specs, split="report", trials=trials)]
             fdir = out / name
             fdir.mkdir(parents=True, exist_ok=True)
+            if (fdir / "results.json").is_file():  # keep the rows of policies this run did not evaluate
+                mine = {r["policy"] for r in rows}
+                old = json.loads((fdir / "results.json").read_text(encoding="utf-8"))
+                rows = [r for r in old if r["policy"] not in mine] + rows
             (fdir / "results.json").write_text(json.dumps(rows, indent=1) + "\n", encoding="utf-8")
             (fdir / "results.md").write_text(suite_markdown(rows, f"{command} (family {name})"), encoding="utf-8")
             by_family[name] = rows
@@ -208,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
         results = run_grid(grid, progress=True)
         fdir = out / name
         fdir.mkdir(parents=True, exist_ok=True)
-        write_outputs(results, fdir, f"{command} (family {name})", plots=False)
+        write_outputs(results, fdir, f"{command} (family {name})", plots=False, merge=True)
         (fdir / "run.json").write_text(json.dumps(run_meta(grid, command, time.perf_counter() - t0), indent=1)
                                        + "\n", encoding="utf-8")
         by_family[name] = [r.row for r in results]
@@ -217,6 +224,11 @@ def main(argv: list[str] | None = None) -> int:
         f = out / fam.name / "results.json"
         if fam.name not in by_family and f.is_file():
             by_family[fam.name] = json.loads(f.read_text(encoding="utf-8"))
+    # every learned policy on disk with its +safe twin, this run's first
+    on_disk = [r["policy"] for rows in by_family.values() for r in rows]
+    learned += [p for p in dict.fromkeys(on_disk) if f"{p}+safe" in on_disk and p not in learned]
+    order = DEFAULT_POLICIES.split(",")
+    learned.sort(key=lambda p: order.index(p) if p in order else len(order))
     (out / "README.md").write_text(summary_markdown(by_family, learned, command), encoding="utf-8")
     print(f"wrote {out / 'README.md'}")
     return 0
