@@ -77,12 +77,12 @@ def test_paper_comparison_marks_shortfalls() -> None:
 def test_default_policies_and_missing_models_are_skipped(tmp_path: Path,
                                                          monkeypatch: pytest.MonkeyPatch) -> None:
     assert rp.default_policies(["dmca", "dmca-lc", "ga3c"]) == [
-        "dmca", "dmca-lc", "ga3c", "orca", "bvc", "dmca+none", "dmca+broadcast", "dmca+distance:6"]
+        "dmca", "dmca-lc", "ga3c", "orca", "bvc", "ga3c-cadrl", "dmca+none", "dmca+broadcast", "dmca+distance:6"]
     import dmca.agent.onnx_policy as op
 
     monkeypatch.setattr(op, "MODELS_DIR", tmp_path)  # an empty models folder: no learned model loads
     choice = rp.choose_policies(["dmca", "dmca-lc"])
-    assert [s.label for s in choice.specs] == ["orca", "bvc"]
+    assert [s.label for s in choice.specs] == ["orca", "bvc", "ga3c-cadrl"]  # the baselines need no card of ours
     skipped = dict(choice.skipped)
     assert set(skipped) == {"dmca", "dmca-lc", "dmca+none", "dmca+broadcast", "dmca+distance:6"}
     assert "dmca.json is missing" in skipped["dmca"] and "dmca-lc.json is missing" in skipped["dmca-lc"]

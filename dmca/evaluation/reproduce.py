@@ -180,7 +180,8 @@ PLANS: tuple[GridPlan, ...] = (
 )
 PLAN_BY_NAME = {p.name: p for p in PLANS}
 DEFAULT_MODELS = ("dmca", "dmca-lc", "ga3c")
-MODEL_BASED = ("orca", "bvc")
+MODEL_BASED = ("orca", "bvc", "ga3c-cadrl")
+"""Baselines run beside the learned models: the planners and the published GA3C-CADRL network."""
 VARIANT_RULES = ("none", "broadcast", "distance:6")
 COMM_DIR = "comm"
 QUICK_MAX_STEPS = 200
