@@ -63,6 +63,9 @@ def test_phase_delays_the_command_and_the_world_measures_its_age(tmp_path: Path)
         (["world", "--scenario", "circle", "--agents", "2", "--out", "OUT", "--max-steps", "0"],
          "--max-steps must be >= 1"),
         (["launch", "--scenario", "circle", "--agents", "2", "--out", "OUT", "--safety", "on"], "invalid choice"),
+        (["launch", "--scenario", "circle", "--agents", "2", "--out", "OUT", "--safety-horizon", "0"],
+         "--safety-horizon must be in (0, 10]"),
+        (["agent", "--id", "0", "--safety-horizon", "-1"], "safety horizon must be in (0, 10]"),
     ],
 )
 def test_bad_phase_or_stagger_is_one_line_exit_2(tmp_path: Path, argv: list[str], message: str):

@@ -47,7 +47,7 @@ import numpy as np
 
 from dmca.agent.observation import Observation
 from dmca.agent.policy import Policy, PolicyOutput
-from dmca.agent.safety import SAFETY_MODES, SafetyLayer, make_safety
+from dmca.agent.safety import SAFETY_MODES, SafetyLayer, SafetySpec, make_safety
 from dmca.errors import UserError
 
 log = logging.getLogger("dmca.agent")
@@ -69,6 +69,8 @@ class NodeConfig:
     comm: str = "learned"
     safety: str = "orca"
     """The safety layer under the policy (``orca``, the default on a robot) or ``none``."""
+    safety_horizon_s: float = 2.0
+    """The layer's horizon, s (static obstacles and moving robots alike; SafetySpec)."""
     connect: list[str] = field(default_factory=list)
     listen: list[str] = field(default_factory=list)
     profile: str = "local"
@@ -233,7 +235,8 @@ class AgentNode:
         self.id = int(cfg.id)
         self.policy, self.comm = make_policy(cfg)
         try:
-            self.safety = make_safety(cfg.safety)
+            h = cfg.safety_horizon_s
+            self.safety = make_safety(cfg.safety, SafetySpec(horizon=h, agent_horizon=h))
         except ValueError as e:
             raise UserError(str(e)) from None
         self.safety_overrides = 0
@@ -728,6 +731,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "resort; dmca/agent/safety.py) or none (the policy's command as it is)",
     )  # fmt: skip
     p.add_argument(
+        "--safety-horizon", type=float, default=2.0, metavar="S",
+        help="how far ahead the safety layer checks a command, s in (0, 10] (default 2; a policy that keeps "
+        "its own distances well, like ga3c-cadrl, is overridden less at 1)",
+    )  # fmt: skip
+    p.add_argument(
         "--comm",
         default="learned",
         help="link rule: learned | none | broadcast | distance:D (default learned)",
@@ -827,6 +835,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
         model=args.model,
         comm=args.comm,
         safety=args.safety,
+        safety_horizon_s=args.safety_horizon,
         connect=list(args.connect),
         listen=list(args.listen),
         profile=args.profile,

@@ -242,9 +242,10 @@ def phase_args(n: int, stagger_ms: float) -> list[list[str]]:
 
 def agent_args(
     policy: str, comm: str, model: str | None, query_timeout_ms: float, extra: Sequence[str] = (),
-    safety: str = "orca",
+    safety: str = "orca", safety_horizon_s: float = 2.0,
 ) -> list[str]:
-    a = ["--policy", policy, "--comm", comm, "--query-timeout-ms", f"{query_timeout_ms:g}", "--safety", safety]
+    a = ["--policy", policy, "--comm", comm, "--query-timeout-ms", f"{query_timeout_ms:g}", "--safety", safety,
+         "--safety-horizon", f"{safety_horizon_s:g}"]
     if model:
         a += ["--model", model]
     return a + list(extra)
@@ -273,6 +274,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--safety", default="orca", choices=SAFETY_MODES,
         help="safety layer under every robot's policy: orca (default) or none (dmca/agent/safety.py)",
     )  # fmt: skip
+    p.add_argument("--safety-horizon", type=float, default=2.0, metavar="S",
+                   help="how far ahead the safety layer checks a command, s (default 2)")
     p.add_argument(
         "--model", default=None, help="model name or path (default: dmca if shipped, else untrained)"
     )
@@ -363,6 +366,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--query-timeout-ms must be > 0 ms, got {args.query_timeout_ms:g}")
     if args.cmd_timeout_ticks < 1:
         raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
+    if not 0.0 < args.safety_horizon <= 10.0:
+        raise UserError(f"--safety-horizon must be in (0, 10] s, got {args.safety_horizon:g}")
     if not args.lost_grace_s >= 0:
         raise UserError(f"--lost-grace-s must be >= 0 s, got {args.lost_grace_s:g}")
     stagger = args.stagger_ms
@@ -432,7 +437,8 @@ def run(args: argparse.Namespace) -> int:
             flush=True,
         )
         fleet.start_world(wargs, connect=args.connect)
-        aargs = agent_args(args.policy, args.comm, model, args.query_timeout_ms, safety=args.safety)
+        aargs = agent_args(args.policy, args.comm, model, args.query_timeout_ms, safety=args.safety,
+                           safety_horizon_s=args.safety_horizon)
         for i, extra in enumerate(phase_args(n, stagger)):
             fleet.start_agent(i, [*aargs, *extra], connect=args.connect)
         while True:

@@ -97,7 +97,8 @@ def _f(x: float | None, fmt: str = "{:.2f}") -> str:
 def summary_markdown(by_family: dict[str, list[dict[str, Any]]], learned: list[str], command: str) -> str:
     lines = [
         "# The safety layer under every policy", "",
-        f"`{command}`", "",
+        "Regenerate: `python -m dmca.evaluation.safety_report --out docs/results/safety` (the last run: "
+        f"`{command}`; every family's own command is in its `results.md`).", "",
         "Every learned policy bare and with the safety layer (`+safe`, `dmca/agent/safety.py`, defaults: 2 s "
         "horizon, 0.05 m margin, ORCA hand-over when something static is in the way), ORCA beside them. "
         "Rates are over all agents of all cells of the family (agent-weighted); per-cell tables are in each "
@@ -173,7 +174,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="2 trials, smallest two N per family (a smoke test)")
     args = ap.parse_args(argv)
     try:
-        names = [t.strip() for t in args.families.split(",") if t.strip()]
+        names = [t.strip() for t in args.families.split(",") if t.strip()]  # none: re-render the summary
         known = {f.name: f for f in FAMILIES}
         bad = [n for n in names if n not in known]
         if bad:
