@@ -15,7 +15,7 @@ $(VENV)/.runtime: pyproject.toml
 # torch==2.13.0 is the CPU build that lies on this machine's disk; any other spec downloads CUDA builds.
 $(VENV)/.dev: $(VENV)/.runtime
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e '.[dev,train,report]'
+	$(PIP) install -q -e '.[dev,train,report,view]'
 	touch $@
 
 demo: $(VENV)/.runtime

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("dmca.training.cli", "train a DMCA (or GA3C-style) policy"),
     "export": ("dmca.training.export_cli", "export a checkpoint to the two ONNX graphs and a model card"),
     "world": ("dmca.sim_world.world_node", "run the world process of a distributed fleet"),
+    "replay": ("dmca.sim_world.replay", "print a run's summary from its MCAP recording (run.mcap)"),
     "agent": ("dmca.agent.node", "run one robot's agent process"),
     "launch": ("dmca.deploy.launch", "launch a world and N agent processes locally over Zenoh"),
     "router": ("dmca.deploy.router", "run a Zenoh router for a multi-machine fleet"),

@@ -14,6 +14,10 @@ Physics, sensing, collisions and metrics are the in-process :class:`~dmca.sim_wo
    (as a robot that no longer answers), and is recorded ``lost``.
 4. At the end: query every robot's ``stats`` (served counts), cross-check the accounting, write
    ``summary.json``, ``comm_cost.md``, ``trajectories.npz`` and, if matplotlib is importable, plots.
+
+Unless ``--no-record``, the run is recorded to ``OUT/run.mcap`` (:mod:`dmca.sim_world.recording`; every
+command, state, link, query count and event the world sees); ``dmca replay`` rebuilds ``summary.json`` from
+it. ``--view`` serves the same messages live to Foxglove (:mod:`dmca.sim_world.live_view`).
 """
 
 from __future__ import annotations
@@ -100,6 +104,8 @@ class WorldNode:
         self._sense_sent_at: dict[int, float] = {}  # tick -> monotonic time its senses went out
         self.cmd_age_ms: list[float] = []  # sense sent -> command received, commands of the current tick
         self._stats_lock = threading.Lock()
+        self.recorder: Any = None  # a WorldRecorder, from run()
+        self._frozen = False  # set when the summary is taken: later commands count nowhere
 
     # -- callbacks ---------------------------------------------------------------------------------------
     def _on_cmd(self, sample: Any) -> None:
@@ -117,15 +123,21 @@ class WorldNode:
             self.drops.drop("cmd", f"cmd of robot {cmd.id} on the key of robot {kid} (fleet of {self.n})")
             return
         with self._cond:
+            if self._frozen:
+                return
             if cmd.tick > self.tick:
                 self.drops.drop("cmd", f"cmd for future tick {cmd.tick} (world at {self.tick})")
                 return
             if not self.acc.add_cmd(cmd):
                 return  # a duplicate
+            age: float | None = None
             if cmd.tick < self.tick:
                 self.late_cmds += 1
             elif cmd.tick in self._sense_sent_at:
-                self.cmd_age_ms.append((time.monotonic() - self._sense_sent_at[cmd.tick]) * 1e3)
+                age = (time.monotonic() - self._sense_sent_at[cmd.tick]) * 1e3
+                self.cmd_age_ms.append(age)
+            if self.recorder is not None:
+                self.recorder.cmd(cmd, self.tick, cmd.tick < self.tick, age)
             self._cmds.setdefault(cmd.tick, {})[cmd.id] = cmd
             prev = self._latest_cmd.get(cmd.id)
             if prev is None or cmd.tick >= prev.tick:
@@ -148,6 +160,8 @@ class WorldNode:
                     if self.started and not self.lost[rid]:
                         self.lost[rid] = True
                         self.lost_step[rid] = self.tick
+                        if self.recorder is not None:
+                            self.recorder.lost(rid, self.tick)
                         _say(f"[world] robot {rid} lost at tick {self.tick}", flush=True)
             elif not self.lost[rid]:
                 self.alive[rid] = True
@@ -179,7 +193,11 @@ class WorldNode:
                 log.debug("stats collect failed: %s", e)
         with self._stats_lock:
             for st in out.values():
+                if self._frozen:
+                    break
                 self.acc.set_stats(st)
+                if self.recorder is not None:
+                    self.recorder.stats(st, self.tick)
         return out
 
     def _stats_poller(self) -> None:
@@ -328,6 +346,7 @@ class WorldNode:
         link_ids = np.full((len(rows), C), -1, dtype=np.int64)
         n_asked = np.zeros((len(rows), 1), dtype=np.int64)
         made = 0
+        pairs: list[tuple[int, int]] = []
         for r, i in enumerate(rows):
             c = cmds[i]
             if c.tick != k:
@@ -337,10 +356,15 @@ class WorldNode:
             link_ids[r, : len(ids)] = ids
             n_asked[r, 0] = c.queries_sent
             made += len(c.links)
+            pairs += [(int(i), int(p)) for p in c.links if 0 <= p < self.n]
         asked = np.arange(max(int(n_asked.max()) if len(rows) else 0, 1))[None, :] < n_asked
         out = PolicyOutput(speed=speed, dpsi=dpsi, links=links, link_ids=link_ids, asked=asked)
         self.acc.add_tick(k, e.pos[0], e.goal[0], e.v_pref[0], e.heading[0], deciding, made)
+        if self.recorder is not None:
+            self.recorder.tick(k, e, self.alive.copy(), deciding, miss, pairs, made)
         e.apply(rows, speed, dpsi, out)
+        if self.recorder is not None:
+            self.recorder.stepped(k, e)
 
     def _done(self) -> bool:
         e = self.engine
@@ -391,78 +415,33 @@ class WorldNode:
         self.wall_s = time.perf_counter() - self.t_start
 
     # -- outputs -----------------------------------------------------------------------------------------
-    def summary(self, interrupted: bool) -> dict[str, Any]:
-        from dmca.sim_world.accounting import latency_summary
-        from dmca.sim_world.metrics import trial_metrics
-
-        rec = self.engine.records()[0]
-        tm = trial_metrics(rec)
-        outcomes = [str(o) for o in tm.outcomes]
-        for i in np.flatnonzero(self.lost):
-            if outcomes[i] not in ("goal", "collision"):
-                outcomes[i] = "lost"
-        n = self.n
-        first = next(iter(self.acc.stats.values()), None)
-        lost = {int(i) for i in np.flatnonzero(self.lost)}
-        dec = self.acc.decision_summary()
-        rate_of = lambda o: float(np.mean([x == o for x in outcomes])) if n else 0.0  # noqa: E731
-        per_agent = self.acc.per_agent()
-        for row in per_agent:
-            i = row["id"]
-            row["outcome"] = outcomes[i]
-            row["goal_step"] = int(rec.goal_step[i])
-            row["collision_step"] = int(rec.collision_step[i])
-            row["lost_step"] = int(self.lost_step[i])
-            row["path_length"] = float(tm.path_length[i])
-        dropped_agents: dict[str, int] = {}
-        for st in self.acc.stats.values():
-            for kind, c in st.dropped.items():
-                dropped_agents[kind] = dropped_agents.get(kind, 0) + c
-        ticks = int(rec.steps)
+    def run_meta(self) -> dict[str, Any]:
+        """The options a summary reports (also the recording's ``run`` metadata)."""
+        a = self.args
         return {
-            "scenario": str(self.scenario.name),
-            "scenario_source": str(self.args.scenario),
-            "policy": first.policy if first else self.args.policy,
-            "comm": first.comm if first else self.args.comm,
-            "model": first.model if first else self.args.model,
-            "mode": self.args.mode,
-            "rate_hz": self.args.rate if self.args.mode == "realtime" else None,
-            "fleet": self.args.fleet,
-            "trial": self.args.trial,
-            "n_agents": n,
-            "ticks": ticks,
-            "max_steps": int(self.engine.max_steps[0]),
-            "interrupted": interrupted,
-            "success_rate": rate_of("goal"),
-            "collision_rate": rate_of("collision"),
-            "stuck_rate": rate_of("stuck"),
-            "timeout_rate": rate_of("timeout"),
-            "lost_rate": rate_of("lost"),
-            "time_to_goal": tm.time_to_goal,
-            "outcomes": outcomes,
-            "messages": self.acc.messages(),
-            "broadcast": self.acc.broadcast(),
-            "deadline_misses": int(self.acc.deadline_misses.sum()),
-            "late_cmds": int(self.late_cmds),
-            "world_overruns": int(self.world_overruns),
-            "agents_lost": len(lost),
-            "lost_ids": sorted(lost),
-            "decision_ms": dec,
-            "cmd_age_ms": latency_summary(self.cmd_age_ms),
-            "compute_ms": self.acc.compute_summary(),
-            "cross_check": self.acc.cross_check(lost),
-            "dropped": {"world": self.drops.counts, "agents": dropped_agents},
-            "wall_s": getattr(self, "wall_s", None),
-            "ticks_per_s": ticks / self.wall_s if getattr(self, "wall_s", 0) else None,
-            "per_agent": per_agent,
-        }
+            "scenario_source": str(a.scenario), "policy": a.policy, "comm": a.comm, "model": a.model,
+            "mode": a.mode, "rate_hz": a.rate if a.mode == "realtime" else None, "fleet": a.fleet,
+            "trial": a.trial, "max_steps": int(self.engine.max_steps[0]),
+        }  # fmt: skip
+
+    def summary(self, interrupted: bool) -> dict[str, Any]:
+        return build_summary(
+            rec=self.engine.records()[0], scenario_name=str(self.scenario.name), meta=self.run_meta(),
+            acc=self.acc, lost=self.lost, lost_step=self.lost_step, late_cmds=self.late_cmds,
+            world_overruns=self.world_overruns, cmd_age_ms=self.cmd_age_ms, world_drops=self.drops.counts,
+            wall_s=getattr(self, "wall_s", None), interrupted=interrupted,
+        )  # fmt: skip
 
     def write_outputs(self, interrupted: bool) -> dict[str, Any]:
         from dmca.evaluation.comm_report import write_comm_report
 
         out = self.out_dir
         out.mkdir(parents=True, exist_ok=True)
+        with self._cond, self._stats_lock:
+            self._frozen = True  # what the summary counts is exactly what the recording holds
         summary = self.summary(interrupted)
+        if self.recorder is not None:
+            self._finish_recording(summary, interrupted)
         (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=2) + "\n")
         write_comm_report(summary, out / "comm_cost.md")
         rec = self.engine.records()[0]
@@ -495,6 +474,46 @@ class WorldNode:
             log.warning("plots failed: %s", e)
         return summary
 
+    # -- recording ---------------------------------------------------------------------------------------
+    def _open_recorder(self) -> None:
+        from dmca.sim_world.recording import WorldRecorder
+
+        a = self.args
+        if a.no_record and a.record:
+            raise UserError("--record and --no-record contradict each other")
+        live = None
+        if a.view:
+            from dmca.sim_world.live_view import FoxgloveLive
+
+            live = FoxgloveLive(host=a.view_host, port=a.view_port, name=f"dmca {a.fleet}")
+            _say(f"[world] live view: open {live.url} in Foxglove (3D panel on /scene)", flush=True)
+        path = None if a.no_record else Path(a.record) if a.record else self.out_dir / "run.mcap"
+        if path is None and live is None:
+            return
+        try:
+            self.recorder = WorldRecorder(path, self.scenario, {"scenario_name": str(self.scenario.name),
+                                          **self.run_meta()}, self.dt, a.mode == "realtime", live=live)  # fmt: skip
+        except OSError as e:
+            if live is not None:
+                live.close()
+            raise UserError(f"cannot write the recording {path}: {e.strerror or e}") from None
+
+    def _finish_recording(self, summary: dict[str, Any], interrupted: bool) -> None:
+        rec = self.recorder
+        final = {
+            "interrupted": interrupted, "wall_s": getattr(self, "wall_s", None), "ticks": summary["ticks"],
+            "engine_t": int(self.engine.t), "world_drops": self.drops.counts, "world_overruns": self.world_overruns,
+            "lost_step": [int(x) for x in self.lost_step], "recording_busy_s": rec.busy_s,
+        }  # fmt: skip
+        try:
+            rec.finish(self.engine, self.alive.copy(), summary["outcomes"], final)
+        except Exception as e:  # a recording must never lose the run's results
+            log.warning("recording failed: %s", e)
+        self.recording_busy_s = rec.busy_s
+        if rec.log.path is not None:
+            _say(f"[world] recorded {rec.log.path} ({rec.log.messages} messages, {rec.busy_s:.2f} s recording "
+                 f"in {summary['wall_s'] or 0:.2f} s of ticking)", flush=True)  # fmt: skip
+
     # -- run ---------------------------------------------------------------------------------------------
     def run(self) -> int:
         import zenoh
@@ -516,6 +535,7 @@ class WorldNode:
         interrupted = False
         poller = threading.Thread(target=self._stats_poller, name="stats-poller", daemon=True)
         try:
+            self._open_recorder()
             enc = zenoh.Encoding(MSGPACK_ENCODING)
             self.pubs_sense = [
                 self.session.declare_publisher(self.keys.sense(i), encoding=enc) for i in range(self.n)
@@ -540,6 +560,8 @@ class WorldNode:
                 for i in np.flatnonzero(~self.alive):  # died while we were checking readiness
                     self.lost[i] = True
                     self.lost_step[i] = 0
+                    if self.recorder is not None:
+                        self.recorder.lost(int(i), 0)
             _say(f"[world] {self.n} robots ready; {args.mode} run of {self.scenario.name}", flush=True)
             poller.start()
             self.loop()
@@ -561,6 +583,89 @@ class WorldNode:
                 except Exception:
                     pass
             self.session.close()
+            if self.recorder is not None:
+                self.recorder.close()  # a run that ended early still leaves a readable file
+
+
+def build_summary(
+    *,
+    rec: Any,
+    scenario_name: str,
+    meta: dict[str, Any],
+    acc: Any,
+    lost: np.ndarray,
+    lost_step: np.ndarray,
+    late_cmds: int,
+    world_overruns: int,
+    cmd_age_ms: list[float],
+    world_drops: dict[str, int],
+    wall_s: float | None,
+    interrupted: bool,
+) -> dict[str, Any]:
+    """``summary.json`` of a run, from the world's record and accounting (the world and ``dmca replay``)."""
+    from dmca.sim_world.accounting import latency_summary
+    from dmca.sim_world.metrics import trial_metrics
+
+    tm = trial_metrics(rec)
+    outcomes = [str(o) for o in tm.outcomes]
+    for i in np.flatnonzero(lost):
+        if outcomes[i] not in ("goal", "collision"):
+            outcomes[i] = "lost"
+    n = rec.n_agents
+    first = next(iter(acc.stats.values()), None)
+    lost_ids = {int(i) for i in np.flatnonzero(lost)}
+    dec = acc.decision_summary()
+    rate_of = lambda o: float(np.mean([x == o for x in outcomes])) if n else 0.0  # noqa: E731
+    per_agent = acc.per_agent()
+    for row in per_agent:
+        i = row["id"]
+        row["outcome"] = outcomes[i]
+        row["goal_step"] = int(rec.goal_step[i])
+        row["collision_step"] = int(rec.collision_step[i])
+        row["lost_step"] = int(lost_step[i])
+        row["path_length"] = float(tm.path_length[i])
+    dropped_agents: dict[str, int] = {}
+    for st in acc.stats.values():
+        for kind, c in st.dropped.items():
+            dropped_agents[kind] = dropped_agents.get(kind, 0) + c
+    ticks = int(rec.steps)
+    return {
+        "scenario": scenario_name,
+        "scenario_source": meta["scenario_source"],
+        "policy": first.policy if first else meta["policy"],
+        "comm": first.comm if first else meta["comm"],
+        "model": first.model if first else meta["model"],
+        "mode": meta["mode"],
+        "rate_hz": meta["rate_hz"],
+        "fleet": meta["fleet"],
+        "trial": meta["trial"],
+        "n_agents": n,
+        "ticks": ticks,
+        "max_steps": int(meta["max_steps"]),
+        "interrupted": interrupted,
+        "success_rate": rate_of("goal"),
+        "collision_rate": rate_of("collision"),
+        "stuck_rate": rate_of("stuck"),
+        "timeout_rate": rate_of("timeout"),
+        "lost_rate": rate_of("lost"),
+        "time_to_goal": tm.time_to_goal,
+        "outcomes": outcomes,
+        "messages": acc.messages(),
+        "broadcast": acc.broadcast(),
+        "deadline_misses": int(acc.deadline_misses.sum()),
+        "late_cmds": int(late_cmds),
+        "world_overruns": int(world_overruns),
+        "agents_lost": len(lost_ids),
+        "lost_ids": sorted(lost_ids),
+        "decision_ms": dec,
+        "cmd_age_ms": latency_summary(cmd_age_ms),
+        "compute_ms": acc.compute_summary(),
+        "cross_check": acc.cross_check(lost_ids),
+        "dropped": {"world": dict(world_drops), "agents": dropped_agents},
+        "wall_s": wall_s,
+        "ticks_per_s": ticks / wall_s if wall_s else None,
+        "per_agent": per_agent,
+    }
 
 
 def session_config(args: argparse.Namespace) -> Any:
@@ -689,6 +794,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--comm", default="", help="label for the summary if no robot reports it")
     p.add_argument("--model", default="", help="label for the summary if no robot reports it")
     p.add_argument("--log-level", default="WARNING", help="logging level")
+    add_recording_arguments(p)
+
+
+def add_recording_arguments(p: argparse.ArgumentParser) -> None:
+    """``--record``, ``--no-record``, ``--view``, ``--view-host``, ``--view-port`` (world and launch)."""
+    g = p.add_argument_group("recording and live view")
+    g.add_argument("--record", default=None, metavar="FILE", help="MCAP recording of the run (default OUT/run.mcap)")
+    g.add_argument("--no-record", action="store_true", help="write no recording")
+    g.add_argument("--view", action="store_true",
+                   help="serve the run live to Foxglove (ws://HOST:PORT; needs pip install 'dmca[view]')")
+    g.add_argument("--view-host", default="127.0.0.1", metavar="HOST", help="live view address (127.0.0.1)")
+    g.add_argument("--view-port", type=int, default=8765, metavar="PORT", help="live view port (8765)")
 
 
 def run(args: argparse.Namespace) -> int:

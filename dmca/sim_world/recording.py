@@ -1,0 +1,595 @@
+"""MCAP recordings of a run (issue 35): what the world saw, tick by tick, in formats robotics viewers read.
+
+A recording is one MCAP file (``run.mcap``) of JSON messages, each channel with a JSON schema. Poses and the
+scene use Foxglove's well-known schema names (``foxglove.PoseInFrame``, ``foxglove.SceneUpdate``,
+``foxglove.Log``), so Foxglove (or Lichtblick) shows the robots in its 3D panel and the events in its Log panel
+without any plug-in; the schemas written here describe the fields we use. Our own messages (``dmca.*``)
+carry everything else. Topics (robot ``i``):
+
+=====================  ========================  ====================================================
+topic                  schema                    what, when
+=====================  ========================  ====================================================
+``/robot/i/pose``      foxglove.PoseInFrame      pose at every tick 0..T (the state sensed at tick k;
+                                                 tick T is the final state)
+``/robot/i/state``     dmca.RobotState           the same ticks: position, velocity, heading, goal,
+                                                 radius, v_pref, active, alive
+``/robot/i/cmd``       dmca.Cmd                  every command the world accepted, in arrival order:
+                                                 all fields of :class:`~dmca.protocol.Cmd` (so new
+                                                 fields flow in), plus how the world received it
+``/robot/i/stats``     dmca.Stats                every stats reply the world got (the last one counts)
+``/world/tick``        dmca.WorldTick            per tick: robots deciding, deadline misses, links
+``/world/events``      foxglove.Log (+ fields)   goal, collision, robot lost, deadline miss, safety
+                                                 override / fallback (when the Cmd has those fields)
+``/scene``             foxglove.SceneUpdate      per tick: robots as disks with a heading arrow and a
+                                                 goal marker, links as lines, colour by outcome
+=====================  ========================  ====================================================
+
+Two metadata records: ``run`` (written at the start: the run's options and the scenario, exactly) and
+``final`` (at the end: what only the world's process knows then, e.g. its wall time and drop counts).
+``dmca replay`` rebuilds ``summary.json`` from these alone (:mod:`dmca.sim_world.replay`).
+
+Timestamps (the message's ``log_time``): simulation time (tick x dt) in lockstep, wall time (Unix ns) in
+realtime; ``publish_time`` is always wall time; ``sequence`` numbers every message of a file in write order.
+
+:class:`McapLog` is the generic writer (also used by ``dmca agent --record``); it can forward every message
+to a live view (:mod:`dmca.sim_world.live_view`). :class:`WorldRecorder` is the world's recorder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import threading
+import time
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+PROFILE = "dmca"
+RECORDING_VERSION = 1
+
+# --- JSON schemas ------------------------------------------------------------------------------------------
+# Written for the fields we emit; the names are Foxglove's well-known schema names.
+
+_NUM = {"type": "number"}
+_INT = {"type": "integer"}
+_STR = {"type": "string"}
+_BOOL = {"type": "boolean"}
+
+
+def _obj(props: dict[str, Any], title: str | None = None, required: bool = False) -> dict[str, Any]:
+    d: dict[str, Any] = {"type": "object", "properties": props}
+    if title:
+        d["title"] = title
+    if required:
+        d["required"] = list(props)
+    return d
+
+
+_TIME = _obj({"sec": _INT, "nsec": _INT}, required=True)
+_VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM}, required=True)
+_QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM}, required=True)
+_POSE = _obj({"position": _VEC3, "orientation": _QUAT}, required=True)
+_COLOR = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM}, required=True)
+_ARR = lambda item: {"type": "array", "items": item}  # noqa: E731
+
+POSE_IN_FRAME = _obj({"timestamp": _TIME, "frame_id": _STR, "pose": _POSE}, "foxglove.PoseInFrame", True)
+
+_CYLINDER = _obj({"pose": _POSE, "size": _VEC3, "bottom_scale": _NUM, "top_scale": _NUM, "color": _COLOR})
+_SPHERE = _obj({"pose": _POSE, "size": _VEC3, "color": _COLOR})
+_ARROW = _obj({"pose": _POSE, "shaft_length": _NUM, "shaft_diameter": _NUM, "head_length": _NUM,
+               "head_diameter": _NUM, "color": _COLOR})  # fmt: skip
+_LINE = _obj({"type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+              "pose": _POSE, "thickness": _NUM, "scale_invariant": _BOOL, "points": _ARR(_VEC3),
+              "color": _COLOR, "colors": _ARR(_COLOR), "indices": _ARR(_INT)})  # fmt: skip
+_TEXT = _obj({"pose": _POSE, "billboard": _BOOL, "font_size": _NUM, "scale_invariant": _BOOL, "color": _COLOR,
+              "text": _STR})  # fmt: skip
+_ENTITY = _obj({
+    "timestamp": _TIME, "frame_id": _STR, "id": _STR, "lifetime": _TIME, "frame_locked": _BOOL,
+    "metadata": _ARR(_obj({"key": _STR, "value": _STR})), "arrows": _ARR(_ARROW), "cubes": _ARR(_obj({})),
+    "spheres": _ARR(_SPHERE), "cylinders": _ARR(_CYLINDER), "lines": _ARR(_LINE), "triangles": _ARR(_obj({})),
+    "texts": _ARR(_TEXT), "models": _ARR(_obj({})),
+})  # fmt: skip
+SCENE_UPDATE = _obj(
+    {"deletions": _ARR(_obj({"timestamp": _TIME, "type": _INT, "id": _STR})), "entities": _ARR(_ENTITY)},
+    "foxglove.SceneUpdate",
+)
+LOG = _obj(
+    {"timestamp": _TIME, "level": {"type": "integer", "description": "1 DEBUG 2 INFO 3 WARNING 4 ERROR 5 FATAL"},
+     "message": _STR, "name": _STR, "file": _STR, "line": _INT,
+     "kind": _STR, "robot": _INT, "tick": _INT, "step": _INT},
+    "foxglove.Log",
+)  # fmt: skip
+_XY = {"type": "array", "items": _NUM, "minItems": 2, "maxItems": 2}
+ROBOT_STATE = _obj({
+    "tick": _INT, "time": _NUM, "id": _INT, "position": _XY, "velocity": _XY, "heading": _NUM, "goal": _XY,
+    "radius": _NUM, "v_pref": _NUM, "active": _BOOL, "alive": _BOOL, "at_goal": _BOOL, "collided": _BOOL,
+}, "dmca.RobotState", True)  # fmt: skip
+WORLD_TICK = _obj({
+    "tick": _INT, "time": _NUM, "deciding": _ARR(_INT), "misses": _ARR(_INT), "links_made": _INT,
+    "links": _ARR(_ARR(_INT)),
+}, "dmca.WorldTick", True)  # fmt: skip
+
+_WIRE_JSON = {"int": _INT, "float": _NUM, "ints": _ARR(_INT), "bool": _BOOL, "str": _STR, "floats": _ARR(_NUM)}
+
+
+def message_schema(cls: type, title: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A JSON schema of a protocol message class, from its fields (and ``WIRE`` types where known)."""
+    wire = getattr(cls, "WIRE", {})
+    props: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        props[f.name] = dict(_WIRE_JSON.get(wire.get(f.name, ""), {}))
+    props.update(extra or {})
+    return _obj(props, title)
+
+
+def fields_json(msg: Any) -> dict[str, Any]:
+    """Every dataclass field of a protocol message as JSON values (tuples and arrays become lists)."""
+    return {f.name: _plain(getattr(msg, f.name)) for f in dataclasses.fields(msg)}
+
+
+def _plain(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, (tuple, list)):
+        return [_plain(v) for v in x]
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return float(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+# --- the generic writer ------------------------------------------------------------------------------------
+
+
+class LiveSink(Protocol):
+    """Where :class:`McapLog` forwards messages as well (a live viewer)."""
+
+    def add_channel(self, topic: str, schema_name: str, schema: dict[str, Any]) -> None: ...
+    def log(self, topic: str, data: bytes, log_time_ns: int) -> None: ...
+    def close(self) -> None: ...
+
+
+class McapLog:
+    """A thread-safe MCAP writer of JSON messages: one channel per topic, one schema per name.
+
+    ``busy_s`` adds up the time spent inside :meth:`log` and :meth:`close` (the recording's own cost).
+    """
+
+    def __init__(self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca") -> None:
+        self.path = None if path is None else Path(path)
+        self._file: Any = None
+        self._w: Any = _NullWriter()
+        if self.path is not None:  # None: only the live view
+            from mcap.writer import CompressionType, Writer
+
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+            self._w = Writer(self._file, compression=CompressionType.ZSTD)
+        self._w.start(profile=PROFILE, library=library)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._lock = threading.Lock()
+        self._seq = 0
+        self.live = live
+        self.busy_s = 0.0
+        self.messages = 0
+        self.closed = False
+
+    def channel(self, topic: str, schema: dict[str, Any]) -> int:
+        """The channel id of ``topic`` (declared on first use, with ``schema``, whose title names it)."""
+        cid = self._channels.get(topic)
+        if cid is not None:
+            return cid
+        name = str(schema["title"])
+        sid = self._schemas.get(name)
+        if sid is None:
+            data = json.dumps(schema, separators=(",", ":")).encode()
+            sid = self._schemas[name] = self._w.register_schema(name=name, encoding="jsonschema", data=data)
+        cid = self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        if self.live is not None:
+            self.live.add_channel(topic, name, schema)
+        return cid
+
+    def log(self, topic: str, schema: dict[str, Any], obj: dict[str, Any], log_time_ns: int) -> None:
+        t0 = time.perf_counter()
+        data = json.dumps(obj, separators=(",", ":")).encode()
+        with self._lock:
+            if self.closed:
+                return
+            cid = self.channel(topic, schema)
+            self._seq += 1
+            self._w.add_message(cid, log_time=int(log_time_ns), data=data, publish_time=time.time_ns(),
+                                sequence=self._seq & 0xFFFFFFFF)  # fmt: skip
+            self.messages += 1
+            if self.live is not None:
+                self.live.log(topic, data, int(log_time_ns))
+            self.busy_s += time.perf_counter() - t0
+
+    def metadata(self, name: str, obj: dict[str, Any]) -> None:
+        """A metadata record ``name`` holding ``obj`` as JSON (under the key ``json``)."""
+        with self._lock:
+            if not self.closed:
+                self._w.add_metadata(name, {"json": json.dumps(_plain(obj))})
+
+    def close(self) -> None:
+        t0 = time.perf_counter()
+        with self._lock:
+            if self.closed:
+                return
+            self.closed = True
+            try:
+                self._w.finish()
+            finally:
+                if self._file is not None:
+                    self._file.close()
+            self.busy_s += time.perf_counter() - t0
+        if self.live is not None:
+            self.live.close()
+
+
+class _NullWriter:
+    """Stands in for the MCAP writer when there is no file (a live view only)."""
+
+    def __init__(self) -> None:
+        self._n = 0
+
+    def _next(self, *a: Any, **k: Any) -> int:
+        self._n += 1
+        return self._n
+
+    register_schema = register_channel = _next
+
+    def start(self, *a: Any, **k: Any) -> None: ...
+    def add_message(self, *a: Any, **k: Any) -> None: ...
+    def add_metadata(self, *a: Any, **k: Any) -> None: ...
+    def finish(self) -> None: ...
+
+
+def time_msg(ns: int) -> dict[str, int]:
+    return {"sec": int(ns // 1_000_000_000), "nsec": int(ns % 1_000_000_000)}
+
+
+def _quat(yaw: float) -> dict[str, float]:
+    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)}
+
+
+def pose_msg(ns: int, x: float, y: float, heading: float, frame: str = "world") -> dict[str, Any]:
+    """A foxglove.PoseInFrame of a planar pose."""
+    return {"timestamp": time_msg(ns), "frame_id": frame,
+            "pose": {"position": {"x": x, "y": y, "z": 0.0}, "orientation": _quat(heading)}}  # fmt: skip
+
+
+# --- the scene ---------------------------------------------------------------------------------------------
+
+COLORS: dict[str, tuple[float, float, float]] = {
+    "active": (0.20, 0.45, 0.90),
+    "goal": (0.15, 0.70, 0.25),
+    "collision": (0.90, 0.15, 0.15),
+    "lost": (0.50, 0.50, 0.50),
+    "stuck": (0.95, 0.60, 0.10),
+    "timeout": (0.60, 0.30, 0.80),
+    "miss": (0.95, 0.85, 0.10),
+    "link": (0.10, 0.10, 0.10),
+    "obstacle": (0.25, 0.25, 0.25),
+}
+"""Colours of the scene, by robot status (``active`` while moving, then its outcome)."""
+
+
+def _color(name: str, a: float = 1.0) -> dict[str, float]:
+    r, g, b = COLORS[name]
+    return {"r": r, "g": g, "b": b, "a": a}
+
+
+def _pose3(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
+    return {"position": {"x": x, "y": y, "z": z}, "orientation": _quat(yaw)}
+
+
+def scene_msg(
+    ns: int,
+    pos: np.ndarray,
+    heading: np.ndarray,
+    goal: np.ndarray,
+    radius: np.ndarray,
+    status: list[str],
+    links: list[tuple[int, int]],
+    obstacles: tuple[np.ndarray, np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """A foxglove.SceneUpdate: robots as disks with heading arrows and goal markers, links as lines."""
+    ts = time_msg(ns)
+    ents = []
+    for i in range(len(status)):
+        x, y, r, h = float(pos[i, 0]), float(pos[i, 1]), float(radius[i]), float(heading[i])
+        c = _color(status[i], 0.8)
+        ents.append({
+            "timestamp": ts, "frame_id": "world", "id": f"robot/{i}", "lifetime": {"sec": 0, "nsec": 0},
+            "frame_locked": False, "metadata": [{"key": "status", "value": status[i]}],
+            "cylinders": [{"pose": _pose3(x, y, 0.05), "size": {"x": 2 * r, "y": 2 * r, "z": 0.1},
+                           "bottom_scale": 1.0, "top_scale": 1.0, "color": c}],
+            "arrows": [{"pose": _pose3(x, y, 0.12, h), "shaft_length": 0.7 * r, "shaft_diameter": 0.08,
+                        "head_length": 0.3 * r + 0.05, "head_diameter": 0.16, "color": _color("link")}],
+            "spheres": [{"pose": _pose3(float(goal[i, 0]), float(goal[i, 1]), 0.05),
+                         "size": {"x": 0.2, "y": 0.2, "z": 0.2}, "color": _color(status[i], 0.5)}],
+            "texts": [{"pose": _pose3(x, y, 0.3), "billboard": True, "font_size": 14.0, "scale_invariant": True,
+                       "color": _color("link"), "text": str(i)}],
+        })  # fmt: skip
+    pts = []
+    for i, j in links:
+        pts.append({"x": float(pos[i, 0]), "y": float(pos[i, 1]), "z": 0.15})
+        pts.append({"x": float(pos[j, 0]), "y": float(pos[j, 1]), "z": 0.15})
+    ents.append({
+        "timestamp": ts, "frame_id": "world", "id": "links", "lifetime": {"sec": 0, "nsec": 0},
+        "frame_locked": False, "metadata": [{"key": "links", "value": str(len(links))}],
+        "lines": [{"type": 2, "pose": _pose3(0.0, 0.0), "thickness": 0.04, "scale_invariant": False,
+                   "points": pts, "color": _color("link", 0.7), "colors": [], "indices": []}],
+    })  # fmt: skip
+    if obstacles is not None and len(obstacles[1]):
+        cyl = [{"pose": _pose3(float(c[0]), float(c[1]), 0.25),
+                "size": {"x": 2 * float(r), "y": 2 * float(r), "z": 0.5},
+                "bottom_scale": 1.0, "top_scale": 1.0, "color": _color("obstacle", 0.9)}
+               for c, r in zip(obstacles[0], obstacles[1])]  # fmt: skip
+        ents.append({"timestamp": ts, "frame_id": "world", "id": "obstacles", "lifetime": {"sec": 0, "nsec": 0},
+                     "frame_locked": False, "metadata": [], "cylinders": cyl})  # fmt: skip
+    return {"deletions": [], "entities": ents}
+
+
+# --- the world's recorder ----------------------------------------------------------------------------------
+
+LEVEL = {"goal": 2, "collision": 4, "lost": 4, "deadline_miss": 3, "safety_override": 2, "safety_fallback": 3}
+
+
+def cmd_schema() -> dict[str, Any]:
+    from dmca.protocol import Cmd
+
+    return message_schema(Cmd, "dmca.Cmd", {"received": _obj({"late": _BOOL, "age_ms": _NUM, "world_tick": _INT})})
+
+
+def stats_schema() -> dict[str, Any]:
+    from dmca.protocol import Stats
+
+    return message_schema(Stats, "dmca.Stats")
+
+
+def world_topics(n: int) -> list[str]:
+    """Every topic a world recording of ``n`` robots has."""
+    per = [f"/robot/{i}/{k}" for i in range(n) for k in ("pose", "state", "cmd", "stats")]
+    return [*per, "/world/tick", "/world/events", "/scene"]
+
+
+class WorldRecorder:
+    """What :class:`~dmca.sim_world.world_node.WorldNode` records (see the module docstring)."""
+
+    def __init__(
+        self,
+        path: str | Path | None,
+        scenario: Any,
+        run_meta: dict[str, Any],
+        dt: float,
+        realtime: bool,
+        live: LiveSink | None = None,
+    ) -> None:
+        from dmca.sim_world.scenario_io import scenario_to_dict
+
+        self.log = McapLog(path, live=live)
+        self.n = int(scenario.n_agents)
+        self.dt = float(dt)
+        self.realtime = bool(realtime)
+        self._cmd_schema = cmd_schema()
+        self._stats_schema = stats_schema()
+        self._obstacles = (np.asarray(scenario.obstacle_centers), np.asarray(scenario.obstacle_radii))
+        self._at_goal = np.zeros(self.n, dtype=bool)
+        self._collided = np.zeros(self.n, dtype=bool)
+        self._lost = np.zeros(self.n, dtype=bool)
+        self._has_safety = [
+            f.name for f in dataclasses.fields(_cmd_cls()) if f.name in ("safety_override", "safety_fallback")
+        ]
+        self.log.metadata("run", {
+            "recording_version": RECORDING_VERSION, "dt": self.dt, "clock": "wall" if realtime else "sim",
+            "n_agents": self.n, "scenario": scenario_to_dict(scenario), **run_meta,
+        })  # fmt: skip
+        # declare every channel up front, so a recording of a short run still lists them all
+        for i in range(self.n):
+            self.log.channel(f"/robot/{i}/pose", POSE_IN_FRAME)
+            self.log.channel(f"/robot/{i}/state", ROBOT_STATE)
+            self.log.channel(f"/robot/{i}/cmd", self._cmd_schema)
+            self.log.channel(f"/robot/{i}/stats", self._stats_schema)
+        self.log.channel("/world/tick", WORLD_TICK)
+        self.log.channel("/world/events", LOG)
+        self.log.channel("/scene", SCENE_UPDATE)
+
+    def ns(self, tick: int) -> int:
+        """The log time of ``tick``: simulation time (lockstep) or now (realtime)."""
+        return time.time_ns() if self.realtime else int(round(tick * self.dt * 1e9))
+
+    @property
+    def busy_s(self) -> float:
+        return self.log.busy_s
+
+    # -- inputs -------------------------------------------------------------------------------------------
+    def cmd(self, cmd: Any, world_tick: int, late: bool, age_ms: float | None) -> None:
+        """One command the world accepted (call in the order they were counted)."""
+        d = fields_json(cmd)
+        d["received"] = {"late": bool(late), "age_ms": age_ms, "world_tick": int(world_tick)}
+        ns = self.ns(cmd.tick)
+        self.log.log(f"/robot/{cmd.id}/cmd", self._cmd_schema, d, ns)
+        for name in self._has_safety:
+            if getattr(cmd, name, False):
+                self.event(name, cmd.id, cmd.tick, f"robot {cmd.id}: {name.replace('_', ' ')} at tick {cmd.tick}")
+
+    def stats(self, st: Any, world_tick: int) -> None:
+        self.log.log(f"/robot/{st.id}/stats", self._stats_schema, fields_json(st), self.ns(world_tick))
+
+    def event(self, kind: str, robot: int, tick: int, message: str, step: int | None = None) -> None:
+        ns = self.ns(tick)
+        d = {"timestamp": time_msg(ns), "level": LEVEL.get(kind, 2), "message": message, "name": "dmca.world",
+             "file": "", "line": 0, "kind": kind, "robot": int(robot), "tick": int(tick)}  # fmt: skip
+        if step is not None:
+            d["step"] = int(step)
+        self.log.log("/world/events", LOG, d, ns)
+
+    def lost(self, robot: int, tick: int) -> None:
+        self._lost[robot] = True
+        self.event("lost", robot, tick, f"robot {robot} lost at tick {tick}")
+
+    def _status(self) -> list[str]:
+        return [
+            "lost" if self._lost[i] else "collision" if self._collided[i] else "goal" if self._at_goal[i]
+            else "active" for i in range(self.n)
+        ]  # fmt: skip
+
+    def _states(self, k: int, engine: Any, alive: np.ndarray) -> None:
+        ns = self.ns(k)
+        t = k * self.dt
+        pos, vel, hd, goal = engine.pos[0], engine.vel[0], engine.heading[0], engine.goal[0]
+        rad, vp = engine.radius[0], engine.v_pref[0]
+        active = engine.active_agents()[0]
+        for i in range(self.n):
+            x, y, h = float(pos[i, 0]), float(pos[i, 1]), float(hd[i])
+            self.log.log(f"/robot/{i}/pose", POSE_IN_FRAME, pose_msg(ns, x, y, h), ns)
+            self.log.log(f"/robot/{i}/state", ROBOT_STATE, {
+                "tick": k, "time": t, "id": i, "position": [x, y], "velocity": [float(vel[i, 0]), float(vel[i, 1])],
+                "heading": h, "goal": [float(goal[i, 0]), float(goal[i, 1])], "radius": float(rad[i]),
+                "v_pref": float(vp[i]), "active": bool(active[i]), "alive": bool(alive[i]),
+                "at_goal": bool(self._at_goal[i]), "collided": bool(self._collided[i]),
+            }, ns)  # fmt: skip
+
+    def tick(
+        self,
+        k: int,
+        engine: Any,
+        alive: np.ndarray,
+        deciding: np.ndarray,
+        miss: np.ndarray,
+        links: list[tuple[int, int]],
+        links_made: int,
+    ) -> None:
+        """Tick ``k``, before the world integrates it: every robot's state, the tick's links and misses."""
+        ns = self.ns(k)
+        self._states(k, engine, alive)
+        misses = [int(i) for i in np.flatnonzero(miss)]
+        self.log.log("/world/tick", WORLD_TICK, {
+            "tick": k, "time": k * self.dt, "deciding": [int(i) for i in np.flatnonzero(deciding)],
+            "misses": misses, "links_made": int(links_made), "links": [[int(i), int(j)] for i, j in links],
+        }, ns)  # fmt: skip
+        for i in misses:
+            self.event("deadline_miss", i, k, f"robot {i} missed the deadline of tick {k}")
+        e = engine
+        self.log.log("/scene", SCENE_UPDATE, scene_msg(
+            ns, e.pos[0], e.heading[0], e.goal[0], e.radius[0], self._status(), links, self._obstacles), ns)
+
+    def stepped(self, k: int, engine: Any) -> None:
+        """After tick ``k`` was integrated: goal and collision events."""
+        at_goal, collided = engine.at_goal[0, : self.n], engine.collided[0, : self.n]
+        for i in np.flatnonzero(at_goal & ~self._at_goal):
+            s = int(engine.goal_step[0, i])
+            self.event("goal", int(i), k, f"robot {i} reached its goal at step {s}", step=s)
+        for i in np.flatnonzero(collided & ~self._collided):
+            s = int(engine.collision_step[0, i])
+            self.event("collision", int(i), k, f"robot {i} collided at step {s}", step=s)
+        self._at_goal = at_goal.copy()
+        self._collided = collided.copy()
+
+    def finish(self, engine: Any, alive: np.ndarray, outcomes: list[str], final: dict[str, Any]) -> None:
+        """The final state (tick T), a last scene coloured by outcome, the ``final`` metadata; then close."""
+        k = int(engine.t)
+        ns = self.ns(k)
+        self._states(k, engine, alive)
+        e = engine
+        self.log.log("/scene", SCENE_UPDATE, scene_msg(
+            ns, e.pos[0], e.heading[0], e.goal[0], e.radius[0], list(outcomes), [], self._obstacles), ns)
+        self.log.metadata("final", {**final, "recording_messages": self.log.messages})
+        self.log.close()
+
+    def close(self) -> None:
+        self.log.close()
+
+
+def _cmd_cls() -> type:
+    from dmca.protocol import Cmd
+
+    return Cmd
+
+
+# --- reading -----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Recording:
+    """A recording read back: metadata, and per topic its decoded messages in write order."""
+
+    path: Path
+    metadata: dict[str, dict[str, Any]]
+    topics: dict[str, list[dict[str, Any]]]
+    schemas: dict[str, str]
+    """topic -> schema name"""
+    log_times: dict[str, list[int]]
+    sequences: dict[str, list[int]]
+    """topic -> the messages' sequence numbers (the order they were written across the whole file)"""
+
+    def merged(self, topics: list[str]) -> list[tuple[str, dict[str, Any]]]:
+        """The messages of several topics as (topic, message), in the order they were written."""
+        rows = [(q, t, m) for t in topics for q, m in zip(self.sequences.get(t, []), self.topics.get(t, []))]
+        rows.sort(key=lambda x: x[0])
+        return [(t, m) for _, t, m in rows]
+
+
+def read_recording(path: str | Path, topics: list[str] | None = None) -> Recording:
+    """Every JSON message of an MCAP file (optionally only ``topics``), in the order they were written.
+
+    Raises :class:`~dmca.errors.UserError` for a missing or unreadable file."""
+    from mcap.exceptions import McapError
+    from mcap.reader import make_reader
+
+    from dmca.errors import UserError
+
+    p = Path(path)
+    if not p.is_file():
+        raise UserError(f"{p}: no such file")
+    rows: dict[str, list[tuple[int, int, dict[str, Any]]]] = {}
+    schemas: dict[str, str] = {}
+    meta: dict[str, dict[str, Any]] = {}
+    try:
+        with open(p, "rb") as f:
+            reader = make_reader(f)
+            for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
+                schemas[channel.topic] = schema.name if schema is not None else ""
+                if channel.message_encoding != "json":
+                    continue
+                rows.setdefault(channel.topic, []).append(
+                    (message.sequence, message.log_time, json.loads(message.data))
+                )
+            for m in reader.iter_metadata():
+                meta[m.name] = json.loads(m.metadata["json"]) if "json" in m.metadata else dict(m.metadata)
+            summary = reader.get_summary()
+            if summary is not None:
+                for ch in summary.channels.values():
+                    schemas.setdefault(ch.topic, summary.schemas[ch.schema_id].name if ch.schema_id else "")
+    except (McapError, ValueError, KeyError, OSError, EOFError) as e:
+        raise UserError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {str(e)[:200]})") from None
+    out: dict[str, list[dict[str, Any]]] = {}
+    times: dict[str, list[int]] = {}
+    seqs: dict[str, list[int]] = {}
+    for topic, r in rows.items():
+        r.sort(key=lambda x: x[0])
+        out[topic] = [x[2] for x in r]
+        times[topic] = [x[1] for x in r]
+        seqs[topic] = [x[0] for x in r]
+    return Recording(path=p, metadata=meta, topics=out, schemas=schemas, log_times=times, sequences=seqs)
+
+
+__all__ = [
+    "COLORS", "LOG", "POSE_IN_FRAME", "ROBOT_STATE", "SCENE_UPDATE", "WORLD_TICK", "LiveSink", "McapLog",
+    "Recording", "WorldRecorder", "cmd_schema", "fields_json", "message_schema", "pose_msg", "read_recording",
+    "scene_msg", "stats_schema", "time_msg", "world_topics",
+]  # fmt: skip
