@@ -88,6 +88,8 @@ class NodeConfig:
     start: tuple[float, float] = (0.0, 0.0)
     start_heading: float = 0.0
     radius: float | None = None
+    record: str | None = None
+    """``--record FILE``: an MCAP recording of this robot's decisions (:mod:`dmca.agent.recording`)."""
 
 
 # --- policy construction ---------------------------------------------------------------------------------
@@ -237,6 +239,14 @@ class AgentNode:
         self.peer_table: Any = None
         self.states_sent = 0
         self.overruns = 0
+        self.recorder: Any = None
+        if cfg.record:
+            from dmca.agent.recording import AgentRecorder
+
+            self.recorder = AgentRecorder(cfg.record, self.id, {
+                "fleet": cfg.fleet, "policy": cfg.policy, "comm": self.comm, "model": self.model_name,
+                "sensing": cfg.sensing,
+            })  # fmt: skip
 
     # -- callbacks ---------------------------------------------------------------------------------------
     def _on_mission(self, sample: Any) -> None:
@@ -427,6 +437,8 @@ class AgentNode:
             session = zenoh.open(self.conf)
         except Exception as e:  # zenoh.ZError: no router answered, TLS refused, address in use, ...
             _say_error(f"cannot open the zenoh session: {_first_line(e)}")
+            if self.recorder is not None:
+                self.recorder.close()
             return 1
         entities: list[Any] = []
         self.board = None
@@ -503,6 +515,8 @@ class AgentNode:
                 except Exception:
                     pass
             session.close()
+            if self.recorder is not None:
+                self.recorder.close()
             if self.drops.total:
                 log.info("agent %d dropped bad messages: %s", self.id, self.drops.counts)
 
@@ -542,6 +556,8 @@ class AgentNode:
             cmd = self.decide(s)
             self.decisions += 1
             cmd_pub.put(encode(cmd))
+            if self.recorder is not None:
+                self.recorder.decision(s, cmd, self._mission)
 
     def own_radius(self) -> float:
         """``--radius`` if given, else the mission's, else 0.5 m."""
@@ -608,6 +624,8 @@ class AgentNode:
             self.decisions += 1
             odom.command(min(cmd.speed, float(m.v_pref)), cmd.dpsi, period)
             cmd_pub.put(encode(cmd))
+            if self.recorder is not None:
+                self.recorder.decision(s, cmd, m)
 
 
 def make_odometry(cfg: NodeConfig, session: Any) -> Any:
@@ -710,6 +728,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=1, help="onnxruntime intra-op threads (default 1)")
     p.add_argument("--models-dir", default=None, help="folder of model cards (default: the repo's models/)")
     p.add_argument("--log-level", default="WARNING", help="logging level (default WARNING)")
+    p.add_argument("--record", default=None, metavar="FILE", help="record this robot's decisions to FILE (MCAP)")
     p.add_argument(
         "--phase-ms", type=float, default=0.0, metavar="MS",
         help="--sensing world: start each decision MS after the tick's sense arrives (staggers a fleet; 0)",
@@ -807,6 +826,7 @@ def config_from_args(args: argparse.Namespace) -> NodeConfig:
         start=_parse_xy(args.start, "--start") if args.start is not None else (0.0, 0.0),
         start_heading=float(opt("start_heading", 0.0)),
         radius=args.radius,
+        record=args.record,
     )
 
 

@@ -283,6 +283,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--startup-timeout", type=float, default=180.0, help="seconds to wait for the robots")
     p.add_argument("--progress-every", type=int, default=50, help="progress line every K ticks")
     p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL at shutdown")
+    from dmca.sim_world.world_node import add_recording_arguments
+
+    add_recording_arguments(p)
+
+
+def recording_args(args: argparse.Namespace) -> list[str]:
+    """The world's recording and live-view options from ``dmca launch``'s."""
+    out: list[str] = []
+    if args.no_record:
+        out.append("--no-record")
+    if args.record:
+        out += ["--record", str(args.record)]
+    if args.view:
+        out += ["--view", "--view-host", args.view_host, "--view-port", str(args.view_port)]
+    return out
 
 
 class _Terminated(Exception):
@@ -312,6 +327,13 @@ def run(args: argparse.Namespace) -> int:
 
         resolve_card(model)  # a clear error now rather than N agent crashes
     out = Path(args.out)
+    if args.no_record and args.record:
+        raise UserError("--record and --no-record contradict each other")
+    if args.view:
+        import importlib.util
+
+        if importlib.util.find_spec("foxglove") is None:
+            raise UserError("--view needs the Foxglove SDK: pip install 'dmca[view]'")
 
     def _term(signum: int, frame: Any) -> None:
         raise _Terminated
@@ -350,6 +372,7 @@ def run(args: argparse.Namespace) -> int:
             wargs += ["--radius", f"{args.radius:g}"]
         if args.max_steps is not None:
             wargs += ["--max-steps", str(args.max_steps)]
+        wargs += recording_args(args)
         print(
             f"[launch] world on {fleet.world_endpoint}, {n} agents ({args.policy}/{args.comm}"
             f"{', model ' + model if model else ''}); logs in {fleet.logs}",
@@ -391,6 +414,9 @@ def run(args: argparse.Namespace) -> int:
                   f"{_ms(age['p50'])} p99 {_ms(age['p99'])}; {s['deadline_misses']} deadline misses")
         print(f"[launch] {comm_cost_line(s)}")
         print(f"[launch] report: {out / 'comm_cost.md'}")
+        rec = Path(args.record) if args.record else out / "run.mcap"
+        if not args.no_record and rec.is_file():
+            print(f"[launch] recording: {rec} (dmca replay {rec}; opens in Foxglove)")
     elif rc == 0:
         rc = 1
     return rc

@@ -51,6 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start jitter bound in metres per trial (default 0.05; 0: exact layouts)")
     p.add_argument("--no-plots", action="store_true", help="skip the plots")
     p.add_argument("--quiet", action="store_true", help="no progress output on stderr")
+    p.add_argument("--record", default=None, metavar="DIR",
+                   help="write one MCAP recording per trial to DIR/<cell>/trial_<k>.mcap (opens in Foxglove)")
 
 
 def _int(text: str, flag: str, minimum: int) -> int:
@@ -221,12 +223,20 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:
         raise UserError(f"--out {out}: cannot create the folder ({exc.strerror})") from None
     command = command_line(args)
+    record = Path(args.record) if args.record else None
+    if record is not None:
+        try:
+            record.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise UserError(f"--record {record}: cannot create the folder ({exc.strerror})") from None
     t0 = time.perf_counter()
-    results = run_grid(grid, progress=not args.quiet)
+    results = run_grid(grid, progress=not args.quiet, record_dir=record)
     wall = time.perf_counter() - t0
     written = write_outputs(results, out, command, plots=not args.no_plots)
     meta = run_meta(grid, command, wall)
     (out / "run.json").write_text(json.dumps(meta, indent=1) + "\n", encoding="utf-8")
     print(f"{len(grid.cells)} cells in {wall:.1f} s; wrote {', '.join(str(p) for p in written[:2])}"
           + (f" and {len(written) - 2} plots" if len(written) > 2 else ""))
+    if record is not None:
+        print(f"recordings: {sum(1 for _ in record.rglob('trial_*.mcap'))} MCAP files in {record}")
     return 0

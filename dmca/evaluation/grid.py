@@ -191,8 +191,17 @@ class Grid:
                 c.trials(1, self.first_trial, self.jitter)
 
 
+def cell_slug(cell: Cell) -> str:
+    """A file-name-safe label of a cell (the folder of its trials' recordings)."""
+    raw = cell_label(cell).replace(" ", "_").replace("=", "")
+    return "".join(ch if ch.isalnum() or ch in "._-+" else "-" for ch in raw)
+
+
 def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial: int = 0,
-             progress: Progress | None = None, jitter: float = JITTER) -> CellResult:
+             progress: Progress | None = None, jitter: float = JITTER,
+             record_dir: Path | None = None) -> CellResult:
+    """Run one cell's trials as one batch; with ``record_dir``, one MCAP per trial in
+    ``record_dir/<cell>/trial_<k>.mcap`` (:func:`~dmca.sim_world.recording.record_episode`)."""
     scens = cell.trials(trials, first_trial, jitter)
     t0 = time.perf_counter()
     max_steps = max(s.max_steps for s in scens)
@@ -206,6 +215,18 @@ def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial
     metrics = [trial_metrics(r) for r in records]
     row = make_row(cell, scens[0], metrics, seed, first_trial, wall)
     row["jitter"] = jitter
+    if record_dir is not None:
+        from dmca.sim_world.dynamics import DT
+        from dmca.sim_world.recording import record_episode
+
+        folder = Path(record_dir) / cell_slug(cell)
+        for k, rec in enumerate(records):
+            meta = {"policy": cell.policy.label, "seed": seed, "trial": first_trial + k, "jitter": jitter,
+                    "outcomes": [str(o) for o in metrics[k].outcomes]}
+            try:
+                record_episode(folder / f"trial_{first_trial + k}.mcap", rec, meta, DT)
+            except OSError as e:
+                raise UserError(f"cannot write the recording in {folder}: {e.strerror or e}") from None
     return CellResult(cell, row, metrics, records[0], wall)
 
 
@@ -222,8 +243,9 @@ def cell_label(cell: Cell) -> str:
     return f"{Path(cell.scenario).name}{n}{r} {cell.policy.label}"
 
 
-def run_grid(grid: Grid, progress: bool = True, stream: TextIO | None = None) -> list[CellResult]:
-    """Run every cell (policies are built once each and reused)."""
+def run_grid(grid: Grid, progress: bool = True, stream: TextIO | None = None,
+             record_dir: Path | None = None) -> list[CellResult]:
+    """Run every cell (policies are built once each and reused); ``record_dir``: see :func:`run_cell`."""
     bar = Progress(len(grid.cells), stream, enabled=progress)
     policies: dict[str, Policy] = {}
     out = []
@@ -233,7 +255,7 @@ def run_grid(grid: Grid, progress: bool = True, stream: TextIO | None = None) ->
             warm_up(cell, policies[cell.policy.label], grid.first_trial)
         bar.start(cell_label(cell))
         res = run_cell(cell, policies[cell.policy.label], grid.trials, grid.seed, grid.first_trial, bar,
-                       grid.jitter)
+                       grid.jitter, record_dir)
         r = res.row
         ttg = "NR" if r["time_to_goal"] is None else f"{r['time_to_goal']:.1f}"
         bar.finish_cell(f"SR {r['success_rate']:.2f} CR {r['collision_rate']:.2f} "
@@ -242,4 +264,5 @@ def run_grid(grid: Grid, progress: bool = True, stream: TextIO | None = None) ->
     return out
 
 
-__all__ = ["Cell", "CellResult", "Grid", "Progress", "run_cell", "run_grid", "make_row", "is_scenario_file"]
+__all__ = ["Cell", "CellResult", "Grid", "Progress", "cell_slug", "run_cell", "run_grid", "make_row",
+           "is_scenario_file"]

@@ -282,6 +282,7 @@ COLORS: dict[str, tuple[float, float, float]] = {
     "timeout": (0.60, 0.30, 0.80),
     "miss": (0.95, 0.85, 0.10),
     "link": (0.10, 0.10, 0.10),
+    "neighbour": (0.55, 0.65, 0.80),
     "obstacle": (0.25, 0.25, 0.25),
 }
 """Colours of the scene, by robot status (``active`` while moving, then its outcome)."""
@@ -305,15 +306,19 @@ def scene_msg(
     status: list[str],
     links: list[tuple[int, int]],
     obstacles: tuple[np.ndarray, np.ndarray] | None = None,
+    ids: list[int] | None = None,
 ) -> dict[str, Any]:
-    """A foxglove.SceneUpdate: robots as disks with heading arrows and goal markers, links as lines."""
+    """A foxglove.SceneUpdate: robots as disks with heading arrows and goal markers, links as lines.
+
+    Rows of ``pos`` etc. are robots; ``links`` are pairs of rows; ``ids`` label the rows (default: row)."""
     ts = time_msg(ns)
     ents = []
     for i in range(len(status)):
+        rid = i if ids is None else ids[i]
         x, y, r, h = float(pos[i, 0]), float(pos[i, 1]), float(radius[i]), float(heading[i])
         c = _color(status[i], 0.8)
         ents.append({
-            "timestamp": ts, "frame_id": "world", "id": f"robot/{i}", "lifetime": {"sec": 0, "nsec": 0},
+            "timestamp": ts, "frame_id": "world", "id": f"robot/{rid}", "lifetime": {"sec": 0, "nsec": 0},
             "frame_locked": False, "metadata": [{"key": "status", "value": status[i]}],
             "cylinders": [{"pose": _pose3(x, y, 0.05), "size": {"x": 2 * r, "y": 2 * r, "z": 0.1},
                            "bottom_scale": 1.0, "top_scale": 1.0, "color": c}],
@@ -322,7 +327,7 @@ def scene_msg(
             "spheres": [{"pose": _pose3(float(goal[i, 0]), float(goal[i, 1]), 0.05),
                          "size": {"x": 0.2, "y": 0.2, "z": 0.2}, "color": _color(status[i], 0.5)}],
             "texts": [{"pose": _pose3(x, y, 0.3), "billboard": True, "font_size": 14.0, "scale_invariant": True,
-                       "color": _color("link"), "text": str(i)}],
+                       "color": _color("link"), "text": str(rid)}],
         })  # fmt: skip
     pts = []
     for i, j in links:
@@ -515,6 +520,64 @@ class WorldRecorder:
         self.log.close()
 
 
+def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) -> None:
+    """An in-process episode (:class:`~dmca.sim_world.engine.EpisodeRecord`, ``dmca eval --record``) as MCAP.
+
+    The same topics as a world recording, less what only a distributed run has (``cmd``, ``stats``):
+    ``/robot/i/pose`` and ``/robot/i/state`` at ticks 0..T (velocity: the last step's displacement / dt),
+    ``/world/tick`` (the links each robot made at each step), ``/world/events`` (goal, collision) and
+    ``/scene``. Timestamps are simulation time."""
+    from dmca.sim_world.scenario_io import scenario_to_dict
+
+    s = rec.scenario
+    n, T = int(s.n_agents), int(rec.steps)
+    log = McapLog(path)
+    log.metadata("run", {"recording_version": RECORDING_VERSION, "dt": dt, "clock": "sim", "n_agents": n,
+                         "scenario": scenario_to_dict(s), "source": "in-process engine", **meta})  # fmt: skip
+    P, H = rec.positions, rec.headings
+    obstacles = (np.asarray(s.obstacle_centers), np.asarray(s.obstacle_radii))
+    for i in range(n):
+        log.channel(f"/robot/{i}/pose", POSE_IN_FRAME)
+        log.channel(f"/robot/{i}/state", ROBOT_STATE)
+    for ch, schema in (("/world/tick", WORLD_TICK), ("/world/events", LOG), ("/scene", SCENE_UPDATE)):
+        log.channel(ch, schema)
+    goals = np.asarray(s.goals, dtype=float)
+    radii = np.asarray(s.radii, dtype=float)
+    for k in range(T + 1):
+        ns = int(round(k * dt * 1e9))
+        vel = (P[k] - P[k - 1]) / dt if k > 0 else np.zeros((n, 2))
+        at_goal = (rec.goal_step >= 0) & (rec.goal_step <= k)
+        collided = (rec.collision_step >= 0) & (rec.collision_step <= k)
+        for i in range(n):
+            x, y, h = float(P[k, i, 0]), float(P[k, i, 1]), float(H[k, i])
+            log.log(f"/robot/{i}/pose", POSE_IN_FRAME, pose_msg(ns, x, y, h), ns)
+            log.log(f"/robot/{i}/state", ROBOT_STATE, {
+                "tick": k, "time": k * dt, "id": i, "position": [x, y],
+                "velocity": [float(vel[i, 0]), float(vel[i, 1])], "heading": h,
+                "goal": [float(goals[i, 0]), float(goals[i, 1])], "radius": float(radii[i]),
+                "v_pref": float(s.v_pref[i]), "active": bool(k < T and not at_goal[i] and not collided[i]),
+                "alive": True, "at_goal": bool(at_goal[i]), "collided": bool(collided[i]),
+            }, ns)  # fmt: skip
+        pairs: list[tuple[int, int]] = []
+        if k < T and rec.links is not None:
+            for i in range(n):
+                pairs += [(i, int(j)) for j in rec.links[k, i] if j >= 0]
+        if k < T:
+            deciding = [int(i) for i in range(n) if not at_goal[i] and not collided[i]]
+            log.log("/world/tick", WORLD_TICK, {"tick": k, "time": k * dt, "deciding": deciding, "misses": [],
+                                               "links_made": len(pairs), "links": [list(x) for x in pairs]}, ns)
+        for i in range(n):
+            for kind, step in (("goal", rec.goal_step[i]), ("collision", rec.collision_step[i])):
+                if step == k and k > 0:
+                    ev = {"timestamp": time_msg(ns), "level": LEVEL[kind], "message": f"robot {i} {kind} at step {k}",
+                          "name": "dmca.engine", "file": "", "line": 0, "kind": kind, "robot": i, "tick": k - 1,
+                          "step": int(step)}  # fmt: skip
+                    log.log("/world/events", LOG, ev, ns)
+        status = ["collision" if collided[i] else "goal" if at_goal[i] else "active" for i in range(n)]
+        log.log("/scene", SCENE_UPDATE, scene_msg(ns, P[k], H[k], goals, radii, status, pairs, obstacles), ns)
+    log.close()
+
+
 def _cmd_cls() -> type:
     from dmca.protocol import Cmd
 
@@ -590,6 +653,6 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
 
 __all__ = [
     "COLORS", "LOG", "POSE_IN_FRAME", "ROBOT_STATE", "SCENE_UPDATE", "WORLD_TICK", "LiveSink", "McapLog",
-    "Recording", "WorldRecorder", "cmd_schema", "fields_json", "message_schema", "pose_msg", "read_recording",
-    "scene_msg", "stats_schema", "time_msg", "world_topics",
+    "Recording", "WorldRecorder", "cmd_schema", "record_episode", "fields_json", "message_schema", "pose_msg",
+    "read_recording", "scene_msg", "stats_schema", "time_msg", "world_topics",
 ]  # fmt: skip
