@@ -351,6 +351,8 @@ def scene_msg(
 
 # --- the world's recorder ----------------------------------------------------------------------------------
 
+SAFETY_FIELDS = ("safety_override", "safety_fallback")
+"""Boolean fields of a Cmd that, when true, also make an event (the safety layer's overrides)."""
 LEVEL = {"goal": 2, "collision": 4, "lost": 4, "deadline_miss": 3, "safety_override": 2, "safety_fallback": 3}
 
 
@@ -396,9 +398,6 @@ class WorldRecorder:
         self._at_goal = np.zeros(self.n, dtype=bool)
         self._collided = np.zeros(self.n, dtype=bool)
         self._lost = np.zeros(self.n, dtype=bool)
-        self._has_safety = [
-            f.name for f in dataclasses.fields(_cmd_cls()) if f.name in ("safety_override", "safety_fallback")
-        ]
         self.log.metadata("run", {
             "recording_version": RECORDING_VERSION, "dt": self.dt, "clock": "wall" if realtime else "sim",
             "n_agents": self.n, "scenario": scenario_to_dict(scenario), **run_meta,
@@ -428,8 +427,8 @@ class WorldRecorder:
         d["received"] = {"late": bool(late), "age_ms": age_ms, "world_tick": int(world_tick)}
         ns = self.ns(cmd.tick)
         self.log.log(f"/robot/{cmd.id}/cmd", self._cmd_schema, d, ns)
-        for name in self._has_safety:
-            if getattr(cmd, name, False):
+        for name in SAFETY_FIELDS:  # present once the Cmd carries them
+            if d.get(name) is True:
                 self.event(name, cmd.id, cmd.tick, f"robot {cmd.id}: {name.replace('_', ' ')} at tick {cmd.tick}")
 
     def stats(self, st: Any, world_tick: int) -> None:
@@ -576,12 +575,6 @@ def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) 
         status = ["collision" if collided[i] else "goal" if at_goal[i] else "active" for i in range(n)]
         log.log("/scene", SCENE_UPDATE, scene_msg(ns, P[k], H[k], goals, radii, status, pairs, obstacles), ns)
     log.close()
-
-
-def _cmd_cls() -> type:
-    from dmca.protocol import Cmd
-
-    return Cmd
 
 
 # --- reading -----------------------------------------------------------------------------------------------
