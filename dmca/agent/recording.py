@@ -56,14 +56,14 @@ class AgentRecorder:
 
     def decision(self, s: Any, cmd: Any, mission: Any) -> None:
         """One decision: the sense it was made on, the command sent, the mission it pursued."""
-        from dmca.sim_world.recording import pose_msg, scene_msg
+        from dmca.sim_world.recording import pose_json, scene_json
 
         ns = int(round(float(s.time) * 1e9))
         if mission is not None and mission is not self._mission:
             self._mission = mission
             self._put("mission", _fields(mission), ns)
         x, y = float(s.pos[0]), float(s.pos[1])
-        self._put("pose", pose_msg(ns, x, y, float(s.heading)), ns)
+        self._put("pose", pose_json(ns, x, y, float(s.heading)), ns)
         self._put("sense", _fields(s), ns)
         self._put("cmd", _fields(cmd), ns)
         n_id = [int(j) for j in np.asarray(s.n_id).reshape(-1)]
@@ -79,15 +79,16 @@ class AgentRecorder:
         slot = {n_id[k]: r + 1 for r, k in enumerate(agents)}
         links = [(0, slot[j]) for j in cmd.links if j in slot]
         obstacles = [k for k, kind in enumerate(kinds) if kind != "agent"]
-        obs = (np.asarray(s.n_pos, dtype=float).reshape(-1, 2)[obstacles],
-               np.asarray(s.n_radius, dtype=float).reshape(-1)[obstacles])  # fmt: skip
+        obs = (np.asarray(s.n_pos, dtype=float).reshape(-1, 2)[obstacles].tolist(),
+               np.asarray(s.n_radius, dtype=float).reshape(-1)[obstacles].tolist())  # fmt: skip
         status = ["active"] + ["neighbour"] * len(agents)
         ids = [self.id] + [n_id[k] for k in agents]
-        self._put("scene", scene_msg(ns, pos, hd, goal, rad, status, links, obs, ids=ids), ns)
+        scene = scene_json(ns, pos.tolist(), hd.tolist(), goal.tolist(), rad.tolist(), status, links, obs, ids=ids)
+        self._put("scene", scene, ns)
         self.decisions += 1
 
     def close(self) -> None:
-        self.log.metadata("final", {"decisions": self.decisions, "recording_busy_s": self.log.busy_s})
+        self.log.metadata("final", {"decisions": self.decisions, "recording_cpu_s": self.log.cpu_s})
         self.log.close()
 
 

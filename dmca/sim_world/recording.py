@@ -40,6 +40,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import queue
 import threading
 import time
 from pathlib import Path
@@ -164,10 +165,16 @@ class LiveSink(Protocol):
 class McapLog:
     """A thread-safe MCAP writer of JSON messages: one channel per topic, one schema per name.
 
-    ``busy_s`` adds up the time spent inside :meth:`log` and :meth:`close` (the recording's own cost).
+    With ``threaded``, messages are queued and encoded and written by a writer thread, in the order they
+    were submitted (callers keep their own order by submitting under their own locks); :meth:`job` queues a
+    function that runs on that thread (it may call :meth:`write`). Without, everything happens in the caller.
+    ``cpu_s`` is the recording's own cost: the callers' time in :meth:`log` / :meth:`job` plus the writer
+    thread's CPU time.
     """
 
-    def __init__(self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca") -> None:
+    def __init__(
+        self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca", threaded: bool = False
+    ) -> None:
         self.path = None if path is None else Path(path)
         self._file: Any = None
         self._w: Any = _NullWriter()
@@ -183,48 +190,113 @@ class McapLog:
         self._lock = threading.Lock()
         self._seq = 0
         self.live = live
-        self.busy_s = 0.0
+        self.caller_s = 0.0
+        self.writer_cpu_s = 0.0
         self.messages = 0
         self.closed = False
+        self._q: queue.SimpleQueue[Any] | None = None
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        if threaded:
+            self._q = queue.SimpleQueue()
+            self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
+            self._thread.start()
+
+    @property
+    def cpu_s(self) -> float:
+        return self.caller_s + self.writer_cpu_s
 
     def channel(self, topic: str, schema: dict[str, Any]) -> int:
         """The channel id of ``topic`` (declared on first use, with ``schema``, whose title names it)."""
         cid = self._channels.get(topic)
         if cid is not None:
             return cid
-        name = str(schema["title"])
-        sid = self._schemas.get(name)
-        if sid is None:
-            data = json.dumps(schema, separators=(",", ":")).encode()
-            sid = self._schemas[name] = self._w.register_schema(name=name, encoding="jsonschema", data=data)
-        cid = self._channels[topic] = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        with self._lock:
+            cid = self._channels.get(topic)
+            if cid is not None:
+                return cid
+            name = str(schema["title"])
+            sid = self._schemas.get(name)
+            if sid is None:
+                data = json.dumps(schema, separators=(",", ":")).encode()
+                sid = self._schemas[name] = self._w.register_schema(name=name, encoding="jsonschema", data=data)
+            cid = self._w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+            self._channels[topic] = cid
         if self.live is not None:
             self.live.add_channel(topic, name, schema)
         return cid
 
-    def log(self, topic: str, schema: dict[str, Any], obj: dict[str, Any], log_time_ns: int) -> None:
-        t0 = time.perf_counter()
-        data = json.dumps(obj, separators=(",", ":")).encode()
+    def write(self, topic: str, schema: dict[str, Any], data: str | bytes, log_time_ns: int,
+              publish_ns: int | None = None) -> None:  # fmt: skip
+        """Write one encoded message now (on the writer thread when threaded)."""
+        b = data.encode() if isinstance(data, str) else data
+        cid = self.channel(topic, schema)
         with self._lock:
-            if self.closed:
+            if self.closed and self._thread is None:
                 return
-            cid = self.channel(topic, schema)
             self._seq += 1
-            self._w.add_message(cid, log_time=int(log_time_ns), data=data, publish_time=time.time_ns(),
-                                sequence=self._seq & 0xFFFFFFFF)  # fmt: skip
+            self._w.add_message(cid, log_time=int(log_time_ns), data=b, sequence=self._seq & 0xFFFFFFFF,
+                                publish_time=time.time_ns() if publish_ns is None else publish_ns)  # fmt: skip
             self.messages += 1
-            if self.live is not None:
-                self.live.log(topic, data, int(log_time_ns))
-            self.busy_s += time.perf_counter() - t0
+        if self.live is not None:
+            self.live.log(topic, b, int(log_time_ns))
+
+    def log(self, topic: str, schema: dict[str, Any], obj: dict[str, Any] | str | bytes, log_time_ns: int) -> None:
+        """One message: a dict (JSON-encoded here or on the writer thread) or encoded JSON."""
+        t0 = time.perf_counter()
+        if self._q is None:
+            data = obj if isinstance(obj, (str, bytes)) else _dumps(obj)
+            self.write(topic, schema, data, log_time_ns)
+        elif not self.closed:
+            self._q.put((self._log_job, (topic, schema, obj, log_time_ns, time.time_ns())))
+        self.caller_s += time.perf_counter() - t0
+
+    def _log_job(self, topic: str, schema: dict[str, Any], obj: Any, ns: int, pub: int) -> None:
+        self.write(topic, schema, obj if isinstance(obj, (str, bytes)) else _dumps(obj), ns, pub)
+
+    def job(self, fn: Any, *args: Any) -> None:
+        """Run ``fn(*args)`` on the writer thread (now, when not threaded), in submission order."""
+        t0 = time.perf_counter()
+        if self._q is None:
+            fn(*args)
+        elif not self.closed:
+            self._q.put((fn, args))
+        self.caller_s += time.perf_counter() - t0
+
+    def _drain(self) -> None:
+        assert self._q is not None
+        c0 = time.thread_time()
+        while True:
+            item = self._q.get()
+            if item is None:
+                break
+            fn, args = item
+            try:
+                fn(*args)
+            except Exception as e:  # keep going: a bad message must not lose the rest of the recording
+                if self.error is None:
+                    self.error = e
+            self.writer_cpu_s = time.thread_time() - c0
+
+    def flush(self) -> None:
+        """Wait until every queued message is written."""
+        if self._q is not None and self._thread is not None and self._thread.is_alive():
+            done = threading.Event()
+            self._q.put((done.set, ()))
+            done.wait()
 
     def metadata(self, name: str, obj: dict[str, Any]) -> None:
-        """A metadata record ``name`` holding ``obj`` as JSON (under the key ``json``)."""
+        """A metadata record ``name`` holding ``obj`` as JSON (under the key ``json``), after what is queued."""
+        self.flush()
         with self._lock:
             if not self.closed:
                 self._w.add_metadata(name, {"json": json.dumps(_plain(obj))})
 
     def close(self) -> None:
         t0 = time.perf_counter()
+        if self._thread is not None and self._q is not None and not self.closed:
+            self._q.put(None)
+            self._thread.join()
         with self._lock:
             if self.closed:
                 return
@@ -234,9 +306,21 @@ class McapLog:
             finally:
                 if self._file is not None:
                     self._file.close()
-            self.busy_s += time.perf_counter() - t0
+        self.caller_s += time.perf_counter() - t0
         if self.live is not None:
             self.live.close()
+
+
+def _np_default(x: Any) -> Any:
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    raise TypeError(f"not JSON: {type(x).__name__}")
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"), default=_np_default)
 
 
 class _NullWriter:
@@ -261,14 +345,29 @@ def time_msg(ns: int) -> dict[str, int]:
     return {"sec": int(ns // 1_000_000_000), "nsec": int(ns % 1_000_000_000)}
 
 
-def _quat(yaw: float) -> dict[str, float]:
-    return {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)}
+def _ts(ns: int) -> str:
+    return f'{{"sec":{ns // 1_000_000_000},"nsec":{ns % 1_000_000_000}}}'
+
+
+def _b(x: bool) -> str:
+    return "true" if x else "false"
+
+
+def _n(x: float) -> str:
+    """A float as JSON (exact: Python's repr round-trips; null when not finite)."""
+    return repr(x) if math.isfinite(x) else "null"
+
+
+def pose_json(ns: int, x: float, y: float, heading: float, frame: str = "world") -> str:
+    """A foxglove.PoseInFrame of a planar pose, encoded (Python floats)."""
+    return (f'{{"timestamp":{_ts(ns)},"frame_id":"{frame}","pose":{{"position":{{"x":{_n(x)},"y":{_n(y)},'
+            f'"z":0.0}},"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(heading / 2.0)!r},'
+            f'"w":{math.cos(heading / 2.0)!r}}}}}}}')  # fmt: skip
 
 
 def pose_msg(ns: int, x: float, y: float, heading: float, frame: str = "world") -> dict[str, Any]:
-    """A foxglove.PoseInFrame of a planar pose."""
-    return {"timestamp": time_msg(ns), "frame_id": frame,
-            "pose": {"position": {"x": x, "y": y, "z": 0.0}, "orientation": _quat(heading)}}  # fmt: skip
+    """:func:`pose_json` as a dict."""
+    return json.loads(pose_json(ns, float(x), float(y), float(heading), frame))
 
 
 # --- the scene ---------------------------------------------------------------------------------------------
@@ -288,65 +387,78 @@ COLORS: dict[str, tuple[float, float, float]] = {
 """Colours of the scene, by robot status (``active`` while moving, then its outcome)."""
 
 
-def _color(name: str, a: float = 1.0) -> dict[str, float]:
-    r, g, b = COLORS[name]
-    return {"r": r, "g": g, "b": b, "a": a}
+def _color(name: str, a: float = 1.0) -> str:
+    r, g, b = COLORS.get(name, COLORS["active"])
+    return f'{{"r":{r},"g":{g},"b":{b},"a":{a}}}'
 
 
-def _pose3(x: float, y: float, z: float = 0.0, yaw: float = 0.0) -> dict[str, Any]:
-    return {"position": {"x": x, "y": y, "z": z}, "orientation": _quat(yaw)}
+def _p3(x: float, y: float, z: float, yaw: float = 0.0) -> str:
+    q = f'"z":{math.sin(yaw / 2.0)!r},"w":{math.cos(yaw / 2.0)!r}' if yaw else '"z":0.0,"w":1.0'
+    return f'{{"position":{{"x":{_n(x)},"y":{_n(y)},"z":{z}}},"orientation":{{"x":0.0,"y":0.0,{q}}}}}'
 
 
-def scene_msg(
+_ZERO = '{"sec":0,"nsec":0}'
+
+
+def scene_json(
     ns: int,
-    pos: np.ndarray,
-    heading: np.ndarray,
-    goal: np.ndarray,
-    radius: np.ndarray,
+    pos: list[list[float]],
+    heading: list[float],
+    goal: list[list[float]],
+    radius: list[float],
     status: list[str],
     links: list[tuple[int, int]],
-    obstacles: tuple[np.ndarray, np.ndarray] | None = None,
+    obstacles: tuple[list[list[float]], list[float]] | None = None,
     ids: list[int] | None = None,
-) -> dict[str, Any]:
-    """A foxglove.SceneUpdate: robots as disks with heading arrows and goal markers, links as lines.
+) -> str:
+    """A foxglove.SceneUpdate, encoded: robots as disks with heading arrows and goal markers, links as lines.
 
-    Rows of ``pos`` etc. are robots; ``links`` are pairs of rows; ``ids`` label the rows (default: row)."""
-    ts = time_msg(ns)
+    Rows of ``pos`` etc. (Python lists) are robots; ``links`` are pairs of rows; ``ids`` label the rows."""
+    ts = _ts(ns)
     ents = []
+    arrow_c = _color("link")
     for i in range(len(status)):
         rid = i if ids is None else ids[i]
-        x, y, r, h = float(pos[i, 0]), float(pos[i, 1]), float(radius[i]), float(heading[i])
-        c = _color(status[i], 0.8)
-        ents.append({
-            "timestamp": ts, "frame_id": "world", "id": f"robot/{rid}", "lifetime": {"sec": 0, "nsec": 0},
-            "frame_locked": False, "metadata": [{"key": "status", "value": status[i]}],
-            "cylinders": [{"pose": _pose3(x, y, 0.05), "size": {"x": 2 * r, "y": 2 * r, "z": 0.1},
-                           "bottom_scale": 1.0, "top_scale": 1.0, "color": c}],
-            "arrows": [{"pose": _pose3(x, y, 0.12, h), "shaft_length": 0.7 * r, "shaft_diameter": 0.08,
-                        "head_length": 0.3 * r + 0.05, "head_diameter": 0.16, "color": _color("link")}],
-            "spheres": [{"pose": _pose3(float(goal[i, 0]), float(goal[i, 1]), 0.05),
-                         "size": {"x": 0.2, "y": 0.2, "z": 0.2}, "color": _color(status[i], 0.5)}],
-            "texts": [{"pose": _pose3(x, y, 0.3), "billboard": True, "font_size": 14.0, "scale_invariant": True,
-                       "color": _color("link"), "text": str(rid)}],
-        })  # fmt: skip
-    pts = []
-    for i, j in links:
-        pts.append({"x": float(pos[i, 0]), "y": float(pos[i, 1]), "z": 0.15})
-        pts.append({"x": float(pos[j, 0]), "y": float(pos[j, 1]), "z": 0.15})
-    ents.append({
-        "timestamp": ts, "frame_id": "world", "id": "links", "lifetime": {"sec": 0, "nsec": 0},
-        "frame_locked": False, "metadata": [{"key": "links", "value": str(len(links))}],
-        "lines": [{"type": 2, "pose": _pose3(0.0, 0.0), "thickness": 0.04, "scale_invariant": False,
-                   "points": pts, "color": _color("link", 0.7), "colors": [], "indices": []}],
-    })  # fmt: skip
+        (x, y), r, h, (gx, gy), st = pos[i], radius[i], heading[i], goal[i], status[i]
+        d = 2 * r
+        ents.append(
+            f'{{"timestamp":{ts},"frame_id":"world","id":"robot/{rid}","lifetime":{_ZERO},"frame_locked":false,'
+            f'"metadata":[{{"key":"status","value":"{st}"}}],'
+            f'"cylinders":[{{"pose":{_p3(x, y, 0.05)},"size":{{"x":{d!r},"y":{d!r},"z":0.1}},"bottom_scale":1.0,'
+            f'"top_scale":1.0,"color":{_color(st, 0.8)}}}],'
+            f'"arrows":[{{"pose":{_p3(x, y, 0.12, h)},"shaft_length":{0.7 * r!r},"shaft_diameter":0.08,'
+            f'"head_length":{0.3 * r + 0.05!r},"head_diameter":0.16,"color":{arrow_c}}}],'
+            f'"spheres":[{{"pose":{_p3(gx, gy, 0.05)},"size":{{"x":0.2,"y":0.2,"z":0.2}},"color":{_color(st, 0.5)}}}],'
+            f'"texts":[{{"pose":{_p3(x, y, 0.3)},"billboard":true,"font_size":14.0,"scale_invariant":true,'
+            f'"color":{arrow_c},"text":"{rid}"}}]}}'
+        )  # fmt: skip
+    pts = ",".join(
+        f'{{"x":{_n(pos[i][0])},"y":{_n(pos[i][1])},"z":0.15}},{{"x":{_n(pos[j][0])},"y":{_n(pos[j][1])},"z":0.15}}'
+        for i, j in links
+    )
+    ents.append(
+        f'{{"timestamp":{ts},"frame_id":"world","id":"links","lifetime":{_ZERO},"frame_locked":false,'
+        f'"metadata":[{{"key":"links","value":"{len(links)}"}}],"lines":[{{"type":2,"pose":{_p3(0.0, 0.0, 0.0)},'
+        f'"thickness":0.04,"scale_invariant":false,"points":[{pts}],"color":{_color("link", 0.7)},'
+        f'"colors":[],"indices":[]}}]}}'
+    )  # fmt: skip
     if obstacles is not None and len(obstacles[1]):
-        cyl = [{"pose": _pose3(float(c[0]), float(c[1]), 0.25),
-                "size": {"x": 2 * float(r), "y": 2 * float(r), "z": 0.5},
-                "bottom_scale": 1.0, "top_scale": 1.0, "color": _color("obstacle", 0.9)}
-               for c, r in zip(obstacles[0], obstacles[1])]  # fmt: skip
-        ents.append({"timestamp": ts, "frame_id": "world", "id": "obstacles", "lifetime": {"sec": 0, "nsec": 0},
-                     "frame_locked": False, "metadata": [], "cylinders": cyl})  # fmt: skip
-    return {"deletions": [], "entities": ents}
+        cyl = ",".join(
+            f'{{"pose":{_p3(c[0], c[1], 0.25)},"size":{{"x":{2 * r!r},"y":{2 * r!r},"z":0.5}},"bottom_scale":1.0,'
+            f'"top_scale":1.0,"color":{_color("obstacle", 0.9)}}}'
+            for c, r in zip(obstacles[0], obstacles[1])
+        )  # fmt: skip
+        ents.append(f'{{"timestamp":{ts},"frame_id":"world","id":"obstacles","lifetime":{_ZERO},'
+                    f'"frame_locked":false,"metadata":[],"cylinders":[{cyl}]}}')  # fmt: skip
+    return f'{{"deletions":[],"entities":[{",".join(ents)}]}}'
+
+
+def state_json(k: int, t: float, i: int, x: float, y: float, vx: float, vy: float, h: float, gx: float, gy: float,
+               r: float, vp: float, active: bool, alive: bool, at_goal: bool, collided: bool) -> str:  # fmt: skip
+    """A dmca.RobotState, encoded."""
+    return (f'{{"tick":{k},"time":{t!r},"id":{i},"position":[{_n(x)},{_n(y)}],"velocity":[{_n(vx)},{_n(vy)}],'
+            f'"heading":{_n(h)},"goal":[{_n(gx)},{_n(gy)}],"radius":{r!r},"v_pref":{vp!r},"active":{_b(active)},'
+            f'"alive":{_b(alive)},"at_goal":{_b(at_goal)},"collided":{_b(collided)}}}')  # fmt: skip
 
 
 # --- the world's recorder ----------------------------------------------------------------------------------
@@ -374,8 +486,31 @@ def world_topics(n: int) -> list[str]:
     return [*per, "/world/tick", "/world/events", "/scene"]
 
 
+_FIELDS: dict[type, tuple[str, ...]] = {}
+
+
+def _field_names(cls: type) -> tuple[str, ...]:
+    names = _FIELDS.get(cls)
+    if names is None:
+        names = _FIELDS[cls] = tuple(f.name for f in dataclasses.fields(cls))
+    return names
+
+
+def event_json(ns: int, kind: str, robot: int, tick: int, message: str, step: int | None = None,
+               name: str = "dmca.world") -> dict[str, Any]:  # fmt: skip
+    """A world event: a foxglove.Log with the event's fields (``kind``, ``robot``, ``tick``, ``step``)."""
+    d = {"timestamp": time_msg(ns), "level": LEVEL.get(kind, 2), "message": message, "name": name, "file": "",
+         "line": 0, "kind": kind, "robot": int(robot), "tick": int(tick)}  # fmt: skip
+    if step is not None:
+        d["step"] = int(step)
+    return d
+
+
 class WorldRecorder:
-    """What :class:`~dmca.sim_world.world_node.WorldNode` records (see the module docstring)."""
+    """What :class:`~dmca.sim_world.world_node.WorldNode` records (see the module docstring).
+
+    The world's threads only copy what they hand over; encoding and writing happen on the recorder's writer
+    thread (``threaded``, the default), in the order the world handed things over."""
 
     def __init__(
         self,
@@ -385,16 +520,18 @@ class WorldRecorder:
         dt: float,
         realtime: bool,
         live: LiveSink | None = None,
+        threaded: bool = True,
     ) -> None:
         from dmca.sim_world.scenario_io import scenario_to_dict
 
-        self.log = McapLog(path, live=live)
+        self.log = McapLog(path, live=live, threaded=threaded)
         self.n = int(scenario.n_agents)
         self.dt = float(dt)
         self.realtime = bool(realtime)
         self._cmd_schema = cmd_schema()
         self._stats_schema = stats_schema()
-        self._obstacles = (np.asarray(scenario.obstacle_centers), np.asarray(scenario.obstacle_radii))
+        oc, orad = np.asarray(scenario.obstacle_centers), np.asarray(scenario.obstacle_radii)
+        self._obstacles = (oc.reshape(-1, 2).tolist(), orad.reshape(-1).tolist())
         self._at_goal = np.zeros(self.n, dtype=bool)
         self._collided = np.zeros(self.n, dtype=bool)
         self._lost = np.zeros(self.n, dtype=bool)
@@ -403,6 +540,7 @@ class WorldRecorder:
             "n_agents": self.n, "scenario": scenario_to_dict(scenario), **run_meta,
         })  # fmt: skip
         # declare every channel up front, so a recording of a short run still lists them all
+        self._topics = [(f"/robot/{i}/pose", f"/robot/{i}/state") for i in range(self.n)]
         for i in range(self.n):
             self.log.channel(f"/robot/{i}/pose", POSE_IN_FRAME)
             self.log.channel(f"/robot/{i}/state", ROBOT_STATE)
@@ -417,13 +555,14 @@ class WorldRecorder:
         return time.time_ns() if self.realtime else int(round(tick * self.dt * 1e9))
 
     @property
-    def busy_s(self) -> float:
-        return self.log.busy_s
+    def cpu_s(self) -> float:
+        """The recording's own cost so far, seconds (see :class:`McapLog`)."""
+        return self.log.cpu_s
 
     # -- inputs -------------------------------------------------------------------------------------------
     def cmd(self, cmd: Any, world_tick: int, late: bool, age_ms: float | None) -> None:
         """One command the world accepted (call in the order they were counted)."""
-        d = fields_json(cmd)
+        d = {name: getattr(cmd, name) for name in _field_names(type(cmd))}
         d["received"] = {"late": bool(late), "age_ms": age_ms, "world_tick": int(world_tick)}
         ns = self.ns(cmd.tick)
         self.log.log(f"/robot/{cmd.id}/cmd", self._cmd_schema, d, ns)
@@ -436,11 +575,7 @@ class WorldRecorder:
 
     def event(self, kind: str, robot: int, tick: int, message: str, step: int | None = None) -> None:
         ns = self.ns(tick)
-        d = {"timestamp": time_msg(ns), "level": LEVEL.get(kind, 2), "message": message, "name": "dmca.world",
-             "file": "", "line": 0, "kind": kind, "robot": int(robot), "tick": int(tick)}  # fmt: skip
-        if step is not None:
-            d["step"] = int(step)
-        self.log.log("/world/events", LOG, d, ns)
+        self.log.log("/world/events", LOG, event_json(ns, kind, robot, tick, message, step), ns)
 
     def lost(self, robot: int, tick: int) -> None:
         self._lost[robot] = True
@@ -452,21 +587,35 @@ class WorldRecorder:
             else "active" for i in range(self.n)
         ]  # fmt: skip
 
-    def _states(self, k: int, engine: Any, alive: np.ndarray) -> None:
-        ns = self.ns(k)
+    def _snapshot(self, engine: Any, alive: np.ndarray) -> tuple[Any, ...]:
+        e, n = engine, self.n
+        return (e.pos[0, :n].tolist(), e.vel[0, :n].tolist(), e.heading[0, :n].tolist(), e.goal[0, :n].tolist(),
+                e.radius[0, :n].tolist(), e.v_pref[0, :n].tolist(), e.active_agents()[0, :n].tolist(),
+                alive[:n].tolist(), self._at_goal.tolist(), self._collided.tolist())  # fmt: skip
+
+    def _write_states(self, k: int, ns: int, snap: tuple[Any, ...]) -> None:
+        pos, vel, hd, goal, rad, vp, active, alive, at_goal, collided = snap
         t = k * self.dt
-        pos, vel, hd, goal = engine.pos[0], engine.vel[0], engine.heading[0], engine.goal[0]
-        rad, vp = engine.radius[0], engine.v_pref[0]
-        active = engine.active_agents()[0]
+        w = self.log.write
         for i in range(self.n):
-            x, y, h = float(pos[i, 0]), float(pos[i, 1]), float(hd[i])
-            self.log.log(f"/robot/{i}/pose", POSE_IN_FRAME, pose_msg(ns, x, y, h), ns)
-            self.log.log(f"/robot/{i}/state", ROBOT_STATE, {
-                "tick": k, "time": t, "id": i, "position": [x, y], "velocity": [float(vel[i, 0]), float(vel[i, 1])],
-                "heading": h, "goal": [float(goal[i, 0]), float(goal[i, 1])], "radius": float(rad[i]),
-                "v_pref": float(vp[i]), "active": bool(active[i]), "alive": bool(alive[i]),
-                "at_goal": bool(self._at_goal[i]), "collided": bool(self._collided[i]),
-            }, ns)  # fmt: skip
+            (x, y), (vx, vy), h, (gx, gy) = pos[i], vel[i], hd[i], goal[i]
+            pt, st = self._topics[i]
+            w(pt, POSE_IN_FRAME, pose_json(ns, x, y, h), ns)
+            w(st, ROBOT_STATE, state_json(k, t, i, x, y, vx, vy, h, gx, gy, rad[i], vp[i], active[i], alive[i],
+                                          at_goal[i], collided[i]), ns)  # fmt: skip
+
+    def _write_tick(self, k: int, ns: int, snap: tuple[Any, ...], deciding: list[int], misses: list[int],
+                    links: list[tuple[int, int]], made: int, status: list[str]) -> None:  # fmt: skip
+        self._write_states(k, ns, snap)
+        lk = ",".join(f"[{i},{j}]" for i, j in links)
+        self.log.write("/world/tick", WORLD_TICK,
+                       f'{{"tick":{k},"time":{k * self.dt!r},"deciding":{deciding},"misses":{misses},'
+                       f'"links_made":{made},"links":[{lk}]}}', ns)  # fmt: skip
+        for i in misses:
+            self.log.write("/world/events", LOG, _dumps(event_json(
+                ns, "deadline_miss", i, k, f"robot {i} missed the deadline of tick {k}")), ns)  # fmt: skip
+        pos, _, hd, goal, rad = snap[:5]
+        self.log.write("/scene", SCENE_UPDATE, scene_json(ns, pos, hd, goal, rad, status, links, self._obstacles), ns)
 
     def tick(
         self,
@@ -479,40 +628,40 @@ class WorldRecorder:
         links_made: int,
     ) -> None:
         """Tick ``k``, before the world integrates it: every robot's state, the tick's links and misses."""
-        ns = self.ns(k)
-        self._states(k, engine, alive)
-        misses = [int(i) for i in np.flatnonzero(miss)]
-        self.log.log("/world/tick", WORLD_TICK, {
-            "tick": k, "time": k * self.dt, "deciding": [int(i) for i in np.flatnonzero(deciding)],
-            "misses": misses, "links_made": int(links_made), "links": [[int(i), int(j)] for i, j in links],
-        }, ns)  # fmt: skip
-        for i in misses:
-            self.event("deadline_miss", i, k, f"robot {i} missed the deadline of tick {k}")
-        e = engine
-        self.log.log("/scene", SCENE_UPDATE, scene_msg(
-            ns, e.pos[0], e.heading[0], e.goal[0], e.radius[0], self._status(), links, self._obstacles), ns)
+        t0 = time.perf_counter()
+        snap = self._snapshot(engine, alive)
+        args = (k, self.ns(k), snap, np.flatnonzero(deciding).tolist(), np.flatnonzero(miss).tolist(), list(links),
+                int(links_made), self._status())  # fmt: skip
+        self.log.caller_s += time.perf_counter() - t0
+        self.log.job(self._write_tick, *args)
 
     def stepped(self, k: int, engine: Any) -> None:
         """After tick ``k`` was integrated: goal and collision events."""
+        t0 = time.perf_counter()
         at_goal, collided = engine.at_goal[0, : self.n], engine.collided[0, : self.n]
-        for i in np.flatnonzero(at_goal & ~self._at_goal):
-            s = int(engine.goal_step[0, i])
-            self.event("goal", int(i), k, f"robot {i} reached its goal at step {s}", step=s)
-        for i in np.flatnonzero(collided & ~self._collided):
-            s = int(engine.collision_step[0, i])
-            self.event("collision", int(i), k, f"robot {i} collided at step {s}", step=s)
+        new_goal, new_hit = at_goal & ~self._at_goal, collided & ~self._collided
         self._at_goal = at_goal.copy()
         self._collided = collided.copy()
+        self.log.caller_s += time.perf_counter() - t0
+        for i in np.flatnonzero(new_goal):
+            s = int(engine.goal_step[0, i])
+            self.event("goal", int(i), k, f"robot {i} reached its goal at step {s}", step=s)
+        for i in np.flatnonzero(new_hit):
+            s = int(engine.collision_step[0, i])
+            self.event("collision", int(i), k, f"robot {i} collided at step {s}", step=s)
 
     def finish(self, engine: Any, alive: np.ndarray, outcomes: list[str], final: dict[str, Any]) -> None:
         """The final state (tick T), a last scene coloured by outcome, the ``final`` metadata; then close."""
         k = int(engine.t)
         ns = self.ns(k)
-        self._states(k, engine, alive)
-        e = engine
-        self.log.log("/scene", SCENE_UPDATE, scene_msg(
-            ns, e.pos[0], e.heading[0], e.goal[0], e.radius[0], list(outcomes), [], self._obstacles), ns)
-        self.log.metadata("final", {**final, "recording_messages": self.log.messages})
+        snap = self._snapshot(engine, alive)
+        self.log.job(self._write_states, k, ns, snap)
+        pos, _, hd, goal, rad = snap[:5]
+        self.log.log("/scene", SCENE_UPDATE,
+                     scene_json(ns, pos, hd, goal, rad, list(outcomes), [], self._obstacles), ns)  # fmt: skip
+        self.log.flush()
+        self.log.metadata("final", {**final, "recording_messages": self.log.messages,
+                                    "recording_cpu_s": self.log.cpu_s})  # fmt: skip
         self.log.close()
 
     def close(self) -> None:
@@ -534,7 +683,7 @@ def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) 
     log.metadata("run", {"recording_version": RECORDING_VERSION, "dt": dt, "clock": "sim", "n_agents": n,
                          "scenario": scenario_to_dict(s), "source": "in-process engine", **meta})  # fmt: skip
     P, H = rec.positions, rec.headings
-    obstacles = (np.asarray(s.obstacle_centers), np.asarray(s.obstacle_radii))
+    obstacles = (np.asarray(s.obstacle_centers).reshape(-1, 2).tolist(), np.asarray(s.obstacle_radii).tolist())
     for i in range(n):
         log.channel(f"/robot/{i}/pose", POSE_IN_FRAME)
         log.channel(f"/robot/{i}/state", ROBOT_STATE)
@@ -549,7 +698,7 @@ def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) 
         collided = (rec.collision_step >= 0) & (rec.collision_step <= k)
         for i in range(n):
             x, y, h = float(P[k, i, 0]), float(P[k, i, 1]), float(H[k, i])
-            log.log(f"/robot/{i}/pose", POSE_IN_FRAME, pose_msg(ns, x, y, h), ns)
+            log.log(f"/robot/{i}/pose", POSE_IN_FRAME, pose_json(ns, x, y, h), ns)
             log.log(f"/robot/{i}/state", ROBOT_STATE, {
                 "tick": k, "time": k * dt, "id": i, "position": [x, y],
                 "velocity": [float(vel[i, 0]), float(vel[i, 1])], "heading": h,
@@ -573,7 +722,8 @@ def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) 
                           "step": int(step)}  # fmt: skip
                     log.log("/world/events", LOG, ev, ns)
         status = ["collision" if collided[i] else "goal" if at_goal[i] else "active" for i in range(n)]
-        log.log("/scene", SCENE_UPDATE, scene_msg(ns, P[k], H[k], goals, radii, status, pairs, obstacles), ns)
+        log.log("/scene", SCENE_UPDATE, scene_json(ns, P[k].tolist(), H[k].tolist(), goals.tolist(), radii.tolist(),
+                                                   status, pairs, obstacles), ns)  # fmt: skip
     log.close()
 
 
@@ -647,5 +797,5 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
 __all__ = [
     "COLORS", "LOG", "POSE_IN_FRAME", "ROBOT_STATE", "SCENE_UPDATE", "WORLD_TICK", "LiveSink", "McapLog",
     "Recording", "WorldRecorder", "cmd_schema", "record_episode", "fields_json", "message_schema", "pose_msg",
-    "read_recording", "scene_msg", "stats_schema", "time_msg", "world_topics",
+    "read_recording", "scene_json", "state_json", "pose_json", "stats_schema", "time_msg", "world_topics",
 ]  # fmt: skip

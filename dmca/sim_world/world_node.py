@@ -503,16 +503,16 @@ class WorldNode:
         final = {
             "interrupted": interrupted, "wall_s": getattr(self, "wall_s", None), "ticks": summary["ticks"],
             "engine_t": int(self.engine.t), "world_drops": self.drops.counts, "world_overruns": self.world_overruns,
-            "lost_step": [int(x) for x in self.lost_step], "recording_busy_s": rec.busy_s,
+            "lost_step": [int(x) for x in self.lost_step],
         }  # fmt: skip
         try:
             rec.finish(self.engine, self.alive.copy(), summary["outcomes"], final)
         except Exception as e:  # a recording must never lose the run's results
             log.warning("recording failed: %s", e)
-        self.recording_busy_s = rec.busy_s
+        self.recording_cpu_s = rec.cpu_s
         if rec.log.path is not None:
-            _say(f"[world] recorded {rec.log.path} ({rec.log.messages} messages, {rec.busy_s:.2f} s recording "
-                 f"in {summary['wall_s'] or 0:.2f} s of ticking)", flush=True)  # fmt: skip
+            _say(f"[world] recorded {rec.log.path} ({rec.log.messages} messages; recording CPU {rec.cpu_s:.3f} s "
+                 f"in {summary['wall_s'] or 0:.3f} s of ticking)", flush=True)  # fmt: skip
 
     # -- run ---------------------------------------------------------------------------------------------
     def run(self) -> int:
