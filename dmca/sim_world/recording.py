@@ -293,10 +293,10 @@ class McapLog:
                 self._w.add_metadata(name, {"json": json.dumps(_plain(obj))})
 
     def close(self) -> None:
-        t0 = time.perf_counter()
         if self._thread is not None and self._q is not None and not self.closed:
             self._q.put(None)
-            self._thread.join()
+            self._thread.join()  # waiting, not working: the writer's CPU is counted on its side
+        t0 = time.perf_counter()
         with self._lock:
             if self.closed:
                 return
