@@ -76,19 +76,23 @@ def test_launch_recording_reads_back(tmp_path: Path):
     for topic, t, m in msgs:
         by_topic.setdefault(topic, []).append((t, m))
     # one pose per robot per tick (0..T: the state of every tick and the final one), on simulation time
+    fleet_states = sorted((m["tick"], t, m) for t, m in by_topic["/world/state"])
+    assert [k for k, _, _ in fleet_states] == list(range(T + 1))
+    assert all(t == k * DT_NS for k, t, _ in fleet_states)
     for i in range(n):
-        poses = by_topic[f"/robot/{i}/pose"]
-        assert sorted(t for t, _ in poses) == [k * DT_NS for k in range(T + 1)]
-        states = sorted((m["tick"], m) for _, m in by_topic[f"/robot/{i}/state"])
-        assert [k for k, _ in states] == list(range(T + 1))
-        for (t, pose), (_, st) in zip(sorted(poses, key=lambda x: x[0]), states):
-            assert pose["pose"]["position"]["x"] == st["position"][0] and pose["timestamp"]["sec"] == t // 10**9
+        poses = sorted(by_topic[f"/robot/{i}/pose"], key=lambda x: x[0])
+        assert [t for t, _ in poses] == [k * DT_NS for k in range(T + 1)]
+        for (t, pose), (_, _, fs) in zip(poses, fleet_states):
+            st = fs["robots"][i]
+            assert st["id"] == i and pose["pose"]["position"]["x"] == st["position"][0]
+            assert pose["timestamp"]["sec"] == t // 10**9
     # commands: every decision, with every Cmd field; links and queries equal summary.json's
     pa = {a["id"]: a for a in s["per_agent"]}
     fields = {f.name for f in dataclasses.fields(Cmd)}
     total_links = 0
+    batches = [m for _, m in by_topic["/world/cmds"]]
     for i in range(n):
-        cmds = [m for _, m in by_topic[f"/robot/{i}/cmd"]]
+        cmds = [c for b in batches for c in b["cmds"] if c["id"] == i]
         assert len(cmds) == pa[i]["decisions"] == T
         assert fields <= set(cmds[0]) and "received" in cmds[0]
         links = sum(len(c["links"]) for c in cmds)
@@ -169,7 +173,7 @@ def test_events_lost_robot_and_agent_record(tmp_path: Path):
         if e["kind"] == "lost":
             assert e["tick"] == pa[3]["lost_step"] >= 10
     # the lost robot is recorded as not alive from then on
-    st3 = r.topics["/robot/3/state"]
+    st3 = [m["robots"][3] | {"tick": m["tick"]} for m in r.topics["/world/state"]]
     assert all(m["alive"] == (m["tick"] < pa[3]["lost_step"]) for m in st3 if m["tick"] != pa[3]["lost_step"])
     assert_replay_equals_summary(out, out / "run.mcap")
     # robot 2's own recording: one cmd and one pose per decision it made, as the world counted them
@@ -179,7 +183,9 @@ def test_events_lost_robot_and_agent_record(tmp_path: Path):
     assert a.schemas["/robot/2/scene"] == "foxglove.SceneUpdate"
     cmds = a.topics["/robot/2/cmd"]
     assert len(cmds) == len(a.topics["/robot/2/pose"]) == len(a.topics["/robot/2/sense"]) == pa[2]["decisions"]
-    assert [c["tick"] for c in cmds] == [c["tick"] for c in r.topics["/robot/2/cmd"]]
+    world_cmds = [c for b in r.topics["/world/cmds"] for c in b["cmds"] if c["id"] == 2]
+    assert [c["tick"] for c in cmds] == [c["tick"] for c in world_cmds]
+    assert [c["links"] for c in cmds] == [c["links"] for c in world_cmds]
     assert a.log_times["/robot/2/cmd"] == [c["tick"] * DT_NS for c in cmds]  # simulation time
     assert a.topics["/robot/2/mission"][0]["goal"] == [0.8, 3.0]
 
@@ -199,7 +205,7 @@ def test_safety_fields_of_a_cmd_flow_into_the_recording(tmp_path: Path):
     rec.cmd(SafeCmd(id=1, tick=0, action=2, speed=1.0, dpsi=0.0), 0, False, 1.0)
     rec.close()
     r = read_recording(tmp_path / "x.mcap")
-    c0 = r.topics["/robot/0/cmd"][0]
+    c0 = r.topics["/world/cmds"][0]["cmds"][0]
     assert c0["safety_override"] is True and c0["safety_fallback"] is False and c0["received"]["age_ms"] == 1.5
     assert [(e["kind"], e["robot"]) for e in r.topics["/world/events"]] == [("safety_override", 0)]
 

@@ -9,11 +9,12 @@ carry everything else. Topics (robot ``i``):
 =====================  ========================  ====================================================
 topic                  schema                    what, when
 =====================  ========================  ====================================================
-``/robot/i/pose``      foxglove.PoseInFrame      pose at every tick 0..T (the state sensed at tick k;
-                                                 tick T is the final state)
-``/robot/i/state``     dmca.RobotState           the same ticks: position, velocity, heading, goal,
-                                                 radius, v_pref, active, alive
-``/robot/i/cmd``       dmca.Cmd                  every command the world accepted, in arrival order:
+``/robot/i/pose``      foxglove.PoseInFrame      robot i's pose at every tick 0..T (the state sensed
+                                                 at tick k; tick T is the final state)
+``/world/state``       dmca.FleetState           the same ticks, every robot: position, velocity,
+                                                 heading, goal, radius, v_pref, active, alive
+``/world/cmds``        dmca.Cmds                 every command the world accepted, in arrival order,
+                                                 one message per tick (those received since the last):
                                                  all fields of :class:`~dmca.protocol.Cmd` (so new
                                                  fields flow in), plus how the world received it
 ``/robot/i/stats``     dmca.Stats                every stats reply the world got (the last one counts)
@@ -23,6 +24,9 @@ topic                  schema                    what, when
 ``/scene``             foxglove.SceneUpdate      per tick: robots as disks with a heading arrow and a
                                                  goal marker, links as lines, colour by outcome
 =====================  ========================  ====================================================
+
+(Per-tick messages rather than one per robot, except the poses, keep the recording's cost low: the MCAP
+writer costs about as much per message as encoding one.)
 
 Two metadata records: ``run`` (written at the start: the run's options and the scenario, exactly) and
 ``final`` (at the end: what only the world's process knows then, e.g. its wall time and drop counts).
@@ -38,6 +42,7 @@ to a live view (:mod:`dmca.sim_world.live_view`). :class:`WorldRecorder` is the 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import queue
@@ -108,6 +113,7 @@ ROBOT_STATE = _obj({
     "tick": _INT, "time": _NUM, "id": _INT, "position": _XY, "velocity": _XY, "heading": _NUM, "goal": _XY,
     "radius": _NUM, "v_pref": _NUM, "active": _BOOL, "alive": _BOOL, "at_goal": _BOOL, "collided": _BOOL,
 }, "dmca.RobotState", True)  # fmt: skip
+FLEET_STATE = _obj({"tick": _INT, "time": _NUM, "robots": _ARR(ROBOT_STATE)}, "dmca.FleetState", True)
 WORLD_TICK = _obj({
     "tick": _INT, "time": _NUM, "deciding": _ARR(_INT), "misses": _ARR(_INT), "links_made": _INT,
     "links": _ARR(_ARR(_INT)),
@@ -353,14 +359,9 @@ def _b(x: bool) -> str:
     return "true" if x else "false"
 
 
-def _n(x: float) -> str:
-    """A float as JSON (exact: Python's repr round-trips; null when not finite)."""
-    return repr(x) if math.isfinite(x) else "null"
-
-
 def pose_json(ns: int, x: float, y: float, heading: float, frame: str = "world") -> str:
-    """A foxglove.PoseInFrame of a planar pose, encoded (Python floats)."""
-    return (f'{{"timestamp":{_ts(ns)},"frame_id":"{frame}","pose":{{"position":{{"x":{_n(x)},"y":{_n(y)},'
+    """A foxglove.PoseInFrame of a planar pose, encoded (finite Python floats: repr is exact JSON)."""
+    return (f'{{"timestamp":{_ts(ns)},"frame_id":"{frame}","pose":{{"position":{{"x":{x!r},"y":{y!r},'
             f'"z":0.0}},"orientation":{{"x":0.0,"y":0.0,"z":{math.sin(heading / 2.0)!r},'
             f'"w":{math.cos(heading / 2.0)!r}}}}}}}')  # fmt: skip
 
@@ -387,17 +388,33 @@ COLORS: dict[str, tuple[float, float, float]] = {
 """Colours of the scene, by robot status (``active`` while moving, then its outcome)."""
 
 
+@functools.lru_cache(maxsize=256)
 def _color(name: str, a: float = 1.0) -> str:
     r, g, b = COLORS.get(name, COLORS["active"])
     return f'{{"r":{r},"g":{g},"b":{b},"a":{a}}}'
 
 
+_Q0 = '{"x":0.0,"y":0.0,"z":0.0,"w":1.0}'
+
+
 def _p3(x: float, y: float, z: float, yaw: float = 0.0) -> str:
-    q = f'"z":{math.sin(yaw / 2.0)!r},"w":{math.cos(yaw / 2.0)!r}' if yaw else '"z":0.0,"w":1.0'
-    return f'{{"position":{{"x":{_n(x)},"y":{_n(y)},"z":{z}}},"orientation":{{"x":0.0,"y":0.0,{q}}}}}'
+    q = f'{{"x":0.0,"y":0.0,"z":{math.sin(yaw / 2.0)!r},"w":{math.cos(yaw / 2.0)!r}}}' if yaw else _Q0
+    return f'{{"position":{{"x":{x!r},"y":{y!r},"z":{z}}},"orientation":{q}}}'
 
 
 _ZERO = '{"sec":0,"nsec":0}'
+
+
+@functools.lru_cache(maxsize=4096)
+def _robot_static(rid: int, r: float, st: str) -> tuple[str, str, str, str]:
+    """The parts of a robot's scene entity that change only with its radius and status."""
+    d = 2 * r
+    return (f'"metadata":[{{"key":"status","value":"{st}"}}],"cylinders":[{{"pose":',
+            f',"size":{{"x":{d!r},"y":{d!r},"z":0.1}},"bottom_scale":1.0,"top_scale":1.0,"color":{_color(st, 0.8)}}}],'
+            f'"arrows":[{{"pose":',
+            f',"shaft_length":{0.7 * r!r},"shaft_diameter":0.08,"head_length":{0.3 * r + 0.05!r},'
+            f'"head_diameter":0.16,"color":{_color("link")}}}],"spheres":[{{"pose":',
+            f',"size":{{"x":0.2,"y":0.2,"z":0.2}},"color":{_color(st, 0.5)}}}],"texts":[{{"pose":')  # fmt: skip
 
 
 def scene_json(
@@ -413,34 +430,30 @@ def scene_json(
 ) -> str:
     """A foxglove.SceneUpdate, encoded: robots as disks with heading arrows and goal markers, links as lines.
 
-    Rows of ``pos`` etc. (Python lists) are robots; ``links`` are pairs of rows; ``ids`` label the rows."""
+    Rows of ``pos`` etc. (Python lists of finite floats) are robots; ``links`` are pairs of rows; ``ids`` label
+    the rows (default: the row)."""
     ts = _ts(ns)
     ents = []
-    arrow_c = _color("link")
+    head = f'{{"timestamp":{ts},"frame_id":"world","id":"'
+    mid = f'","lifetime":{_ZERO},"frame_locked":false,'
+    text_tail = f',"billboard":true,"font_size":14.0,"scale_invariant":true,"color":{_color("link")},"text":"'
+    sin, cos = math.sin, math.cos
     for i in range(len(status)):
         rid = i if ids is None else ids[i]
-        (x, y), r, h, (gx, gy), st = pos[i], radius[i], heading[i], goal[i], status[i]
-        d = 2 * r
-        ents.append(
-            f'{{"timestamp":{ts},"frame_id":"world","id":"robot/{rid}","lifetime":{_ZERO},"frame_locked":false,'
-            f'"metadata":[{{"key":"status","value":"{st}"}}],'
-            f'"cylinders":[{{"pose":{_p3(x, y, 0.05)},"size":{{"x":{d!r},"y":{d!r},"z":0.1}},"bottom_scale":1.0,'
-            f'"top_scale":1.0,"color":{_color(st, 0.8)}}}],'
-            f'"arrows":[{{"pose":{_p3(x, y, 0.12, h)},"shaft_length":{0.7 * r!r},"shaft_diameter":0.08,'
-            f'"head_length":{0.3 * r + 0.05!r},"head_diameter":0.16,"color":{arrow_c}}}],'
-            f'"spheres":[{{"pose":{_p3(gx, gy, 0.05)},"size":{{"x":0.2,"y":0.2,"z":0.2}},"color":{_color(st, 0.5)}}}],'
-            f'"texts":[{{"pose":{_p3(x, y, 0.3)},"billboard":true,"font_size":14.0,"scale_invariant":true,'
-            f'"color":{arrow_c},"text":"{rid}"}}]}}'
-        )  # fmt: skip
+        (x, y), h, (gx, gy) = pos[i], heading[i], goal[i]
+        a, b, c, d = _robot_static(rid, radius[i], status[i])
+        xy = f'{{"position":{{"x":{x!r},"y":{y!r},"z":'
+        q = f'{{"x":0.0,"y":0.0,"z":{sin(h / 2.0)!r},"w":{cos(h / 2.0)!r}}}'
+        ents.append(f'{head}robot/{rid}{mid}{a}{xy}0.05}},"orientation":{_Q0}}}{b}{xy}0.12}},"orientation":{q}}}{c}'
+                    f'{_p3(gx, gy, 0.05)}{d}{xy}0.3}},"orientation":{_Q0}}}{text_tail}{rid}"}}]}}')  # fmt: skip
     pts = ",".join(
-        f'{{"x":{_n(pos[i][0])},"y":{_n(pos[i][1])},"z":0.15}},{{"x":{_n(pos[j][0])},"y":{_n(pos[j][1])},"z":0.15}}'
+        f'{{"x":{pos[i][0]!r},"y":{pos[i][1]!r},"z":0.15}},{{"x":{pos[j][0]!r},"y":{pos[j][1]!r},"z":0.15}}'
         for i, j in links
     )
     ents.append(
-        f'{{"timestamp":{ts},"frame_id":"world","id":"links","lifetime":{_ZERO},"frame_locked":false,'
-        f'"metadata":[{{"key":"links","value":"{len(links)}"}}],"lines":[{{"type":2,"pose":{_p3(0.0, 0.0, 0.0)},'
-        f'"thickness":0.04,"scale_invariant":false,"points":[{pts}],"color":{_color("link", 0.7)},'
-        f'"colors":[],"indices":[]}}]}}'
+        f'{head}links{mid}"metadata":[{{"key":"links","value":"{len(links)}"}}],"lines":[{{"type":2,'
+        f'"pose":{{"position":{{"x":0.0,"y":0.0,"z":0.0}},"orientation":{_Q0}}},"thickness":0.04,'
+        f'"scale_invariant":false,"points":[{pts}],"color":{_color("link", 0.7)},"colors":[],"indices":[]}}]}}'
     )  # fmt: skip
     if obstacles is not None and len(obstacles[1]):
         cyl = ",".join(
@@ -448,16 +461,15 @@ def scene_json(
             f'"top_scale":1.0,"color":{_color("obstacle", 0.9)}}}'
             for c, r in zip(obstacles[0], obstacles[1])
         )  # fmt: skip
-        ents.append(f'{{"timestamp":{ts},"frame_id":"world","id":"obstacles","lifetime":{_ZERO},'
-                    f'"frame_locked":false,"metadata":[],"cylinders":[{cyl}]}}')  # fmt: skip
+        ents.append(f'{head}obstacles{mid}"metadata":[],"cylinders":[{cyl}]}}')
     return f'{{"deletions":[],"entities":[{",".join(ents)}]}}'
 
 
 def state_json(k: int, t: float, i: int, x: float, y: float, vx: float, vy: float, h: float, gx: float, gy: float,
                r: float, vp: float, active: bool, alive: bool, at_goal: bool, collided: bool) -> str:  # fmt: skip
-    """A dmca.RobotState, encoded."""
-    return (f'{{"tick":{k},"time":{t!r},"id":{i},"position":[{_n(x)},{_n(y)}],"velocity":[{_n(vx)},{_n(vy)}],'
-            f'"heading":{_n(h)},"goal":[{_n(gx)},{_n(gy)}],"radius":{r!r},"v_pref":{vp!r},"active":{_b(active)},'
+    """A dmca.RobotState, encoded (finite Python floats)."""
+    return (f'{{"tick":{k},"time":{t!r},"id":{i},"position":[{x!r},{y!r}],"velocity":[{vx!r},{vy!r}],'
+            f'"heading":{h!r},"goal":[{gx!r},{gy!r}],"radius":{r!r},"v_pref":{vp!r},"active":{_b(active)},'
             f'"alive":{_b(alive)},"at_goal":{_b(at_goal)},"collided":{_b(collided)}}}')  # fmt: skip
 
 
@@ -469,9 +481,15 @@ LEVEL = {"goal": 2, "collision": 4, "lost": 4, "deadline_miss": 3, "safety_overr
 
 
 def cmd_schema() -> dict[str, Any]:
+    """dmca.Cmd: every field of :class:`~dmca.protocol.Cmd`, plus how the world received it."""
     from dmca.protocol import Cmd
 
     return message_schema(Cmd, "dmca.Cmd", {"received": _obj({"late": _BOOL, "age_ms": _NUM, "world_tick": _INT})})
+
+
+def cmds_schema() -> dict[str, Any]:
+    """dmca.Cmds: the commands the world received during one tick, in arrival order."""
+    return _obj({"world_tick": _INT, "cmds": _ARR(cmd_schema())}, "dmca.Cmds", True)
 
 
 def stats_schema() -> dict[str, Any]:
@@ -482,8 +500,8 @@ def stats_schema() -> dict[str, Any]:
 
 def world_topics(n: int) -> list[str]:
     """Every topic a world recording of ``n`` robots has."""
-    per = [f"/robot/{i}/{k}" for i in range(n) for k in ("pose", "state", "cmd", "stats")]
-    return [*per, "/world/tick", "/world/events", "/scene"]
+    per = [f"/robot/{i}/{k}" for i in range(n) for k in ("pose", "stats")]
+    return [*per, "/world/state", "/world/cmds", "/world/tick", "/world/events", "/scene"]
 
 
 _FIELDS: dict[type, tuple[str, ...]] = {}
@@ -510,7 +528,8 @@ class WorldRecorder:
     """What :class:`~dmca.sim_world.world_node.WorldNode` records (see the module docstring).
 
     The world's threads only copy what they hand over; encoding and writing happen on the recorder's writer
-    thread (``threaded``, the default), in the order the world handed things over."""
+    thread (``threaded``, the default), in the order the world handed things over. Commands are buffered as
+    they arrive and written as one ``/world/cmds`` message per tick, just before that tick's record."""
 
     def __init__(
         self,
@@ -528,24 +547,26 @@ class WorldRecorder:
         self.n = int(scenario.n_agents)
         self.dt = float(dt)
         self.realtime = bool(realtime)
-        self._cmd_schema = cmd_schema()
+        self._cmds_schema = cmds_schema()
         self._stats_schema = stats_schema()
         oc, orad = np.asarray(scenario.obstacle_centers), np.asarray(scenario.obstacle_radii)
         self._obstacles = (oc.reshape(-1, 2).tolist(), orad.reshape(-1).tolist())
         self._at_goal = np.zeros(self.n, dtype=bool)
         self._collided = np.zeros(self.n, dtype=bool)
         self._lost = np.zeros(self.n, dtype=bool)
+        self._buf: list[tuple[Any, int, bool, float | None, int]] = []
+        self._buf_lock = threading.Lock()
         self.log.metadata("run", {
             "recording_version": RECORDING_VERSION, "dt": self.dt, "clock": "wall" if realtime else "sim",
             "n_agents": self.n, "scenario": scenario_to_dict(scenario), **run_meta,
         })  # fmt: skip
         # declare every channel up front, so a recording of a short run still lists them all
-        self._topics = [(f"/robot/{i}/pose", f"/robot/{i}/state") for i in range(self.n)]
+        self._pose_topics = [f"/robot/{i}/pose" for i in range(self.n)]
         for i in range(self.n):
             self.log.channel(f"/robot/{i}/pose", POSE_IN_FRAME)
-            self.log.channel(f"/robot/{i}/state", ROBOT_STATE)
-            self.log.channel(f"/robot/{i}/cmd", self._cmd_schema)
             self.log.channel(f"/robot/{i}/stats", self._stats_schema)
+        self.log.channel("/world/state", FLEET_STATE)
+        self.log.channel("/world/cmds", self._cmds_schema)
         self.log.channel("/world/tick", WORLD_TICK)
         self.log.channel("/world/events", LOG)
         self.log.channel("/scene", SCENE_UPDATE)
@@ -562,13 +583,33 @@ class WorldRecorder:
     # -- inputs -------------------------------------------------------------------------------------------
     def cmd(self, cmd: Any, world_tick: int, late: bool, age_ms: float | None) -> None:
         """One command the world accepted (call in the order they were counted)."""
-        d = {name: getattr(cmd, name) for name in _field_names(type(cmd))}
-        d["received"] = {"late": bool(late), "age_ms": age_ms, "world_tick": int(world_tick)}
-        ns = self.ns(cmd.tick)
-        self.log.log(f"/robot/{cmd.id}/cmd", self._cmd_schema, d, ns)
-        for name in SAFETY_FIELDS:  # present once the Cmd carries them
-            if d.get(name) is True:
-                self.event(name, cmd.id, cmd.tick, f"robot {cmd.id}: {name.replace('_', ' ')} at tick {cmd.tick}")
+        t0 = time.perf_counter()
+        item = (cmd, int(world_tick), bool(late), age_ms, time.time_ns() if self.realtime else 0)
+        with self._buf_lock:
+            self._buf.append(item)
+        self.log.caller_s += time.perf_counter() - t0
+
+    def _take_cmds(self) -> list[tuple[Any, int, bool, float | None, int]]:
+        with self._buf_lock:
+            buf, self._buf = self._buf, []
+        return buf
+
+    def _write_cmds(self, k: int, ns: int, buf: list[tuple[Any, int, bool, float | None, int]]) -> None:
+        """``/world/cmds``: the commands received since the last tick record, in arrival order."""
+        if not buf:
+            return
+        out = []
+        for cmd, wt, late, age, _ in buf:
+            d = {name: getattr(cmd, name) for name in _field_names(type(cmd))}
+            d["received"] = {"late": late, "age_ms": age, "world_tick": wt}
+            out.append(d)
+        self.log.write("/world/cmds", self._cmds_schema, _dumps({"world_tick": k, "cmds": out}), ns)
+        for d in out:
+            for name in SAFETY_FIELDS:  # present once the Cmd carries them
+                if d.get(name) is True:
+                    i, t = d["id"], d["tick"]
+                    ev = event_json(self.ns(t), name, i, t, f"robot {i}: {name.replace('_', ' ')} at tick {t}")
+                    self.log.write("/world/events", LOG, _dumps(ev), ns)
 
     def stats(self, st: Any, world_tick: int) -> None:
         self.log.log(f"/robot/{st.id}/stats", self._stats_schema, fields_json(st), self.ns(world_tick))
@@ -597,15 +638,17 @@ class WorldRecorder:
         pos, vel, hd, goal, rad, vp, active, alive, at_goal, collided = snap
         t = k * self.dt
         w = self.log.write
+        rows = []
         for i in range(self.n):
             (x, y), (vx, vy), h, (gx, gy) = pos[i], vel[i], hd[i], goal[i]
-            pt, st = self._topics[i]
-            w(pt, POSE_IN_FRAME, pose_json(ns, x, y, h), ns)
-            w(st, ROBOT_STATE, state_json(k, t, i, x, y, vx, vy, h, gx, gy, rad[i], vp[i], active[i], alive[i],
-                                          at_goal[i], collided[i]), ns)  # fmt: skip
+            w(self._pose_topics[i], POSE_IN_FRAME, pose_json(ns, x, y, h), ns)
+            rows.append(state_json(k, t, i, x, y, vx, vy, h, gx, gy, rad[i], vp[i], active[i], alive[i], at_goal[i],
+                                   collided[i]))  # fmt: skip
+        w("/world/state", FLEET_STATE, f'{{"tick":{k},"time":{t!r},"robots":[{",".join(rows)}]}}', ns)
 
     def _write_tick(self, k: int, ns: int, snap: tuple[Any, ...], deciding: list[int], misses: list[int],
-                    links: list[tuple[int, int]], made: int, status: list[str]) -> None:  # fmt: skip
+                    links: list[tuple[int, int]], made: int, status: list[str], buf: list[Any]) -> None:  # fmt: skip
+        self._write_cmds(k, ns, buf)
         self._write_states(k, ns, snap)
         lk = ",".join(f"[{i},{j}]" for i, j in links)
         self.log.write("/world/tick", WORLD_TICK,
@@ -627,11 +670,12 @@ class WorldRecorder:
         links: list[tuple[int, int]],
         links_made: int,
     ) -> None:
-        """Tick ``k``, before the world integrates it: every robot's state, the tick's links and misses."""
+        """Tick ``k``, before the world integrates it: the commands received since the last tick, every
+        robot's state, the tick's links and misses, the scene."""
         t0 = time.perf_counter()
         snap = self._snapshot(engine, alive)
         args = (k, self.ns(k), snap, np.flatnonzero(deciding).tolist(), np.flatnonzero(miss).tolist(), list(links),
-                int(links_made), self._status())  # fmt: skip
+                int(links_made), self._status(), self._take_cmds())  # fmt: skip
         self.log.caller_s += time.perf_counter() - t0
         self.log.job(self._write_tick, *args)
 
@@ -651,10 +695,12 @@ class WorldRecorder:
             self.event("collision", int(i), k, f"robot {i} collided at step {s}", step=s)
 
     def finish(self, engine: Any, alive: np.ndarray, outcomes: list[str], final: dict[str, Any]) -> None:
-        """The final state (tick T), a last scene coloured by outcome, the ``final`` metadata; then close."""
+        """The last commands and the final state (tick T), a last scene coloured by outcome, the ``final``
+        metadata; then close."""
         k = int(engine.t)
         ns = self.ns(k)
         snap = self._snapshot(engine, alive)
+        self.log.job(self._write_cmds, k, ns, self._take_cmds())
         self.log.job(self._write_states, k, ns, snap)
         pos, _, hd, goal, rad = snap[:5]
         self.log.log("/scene", SCENE_UPDATE,
@@ -665,14 +711,17 @@ class WorldRecorder:
         self.log.close()
 
     def close(self) -> None:
+        """Close (what is buffered is written first)."""
+        if not self.log.closed:
+            self.log.job(self._write_cmds, -1, self.ns(0), self._take_cmds())
         self.log.close()
 
 
 def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) -> None:
     """An in-process episode (:class:`~dmca.sim_world.engine.EpisodeRecord`, ``dmca eval --record``) as MCAP.
 
-    The same topics as a world recording, less what only a distributed run has (``cmd``, ``stats``):
-    ``/robot/i/pose`` and ``/robot/i/state`` at ticks 0..T (velocity: the last step's displacement / dt),
+    The same topics as a world recording, less what only a distributed run has (commands, stats):
+    ``/robot/i/pose`` and ``/world/state`` at ticks 0..T (velocity: the last step's displacement / dt),
     ``/world/tick`` (the links each robot made at each step), ``/world/events`` (goal, collision) and
     ``/scene``. Timestamps are simulation time."""
     from dmca.sim_world.scenario_io import scenario_to_dict
@@ -686,26 +735,26 @@ def record_episode(path: str | Path, rec: Any, meta: dict[str, Any], dt: float) 
     obstacles = (np.asarray(s.obstacle_centers).reshape(-1, 2).tolist(), np.asarray(s.obstacle_radii).tolist())
     for i in range(n):
         log.channel(f"/robot/{i}/pose", POSE_IN_FRAME)
-        log.channel(f"/robot/{i}/state", ROBOT_STATE)
-    for ch, schema in (("/world/tick", WORLD_TICK), ("/world/events", LOG), ("/scene", SCENE_UPDATE)):
+    for ch, schema in (("/world/state", FLEET_STATE), ("/world/tick", WORLD_TICK), ("/world/events", LOG),
+                       ("/scene", SCENE_UPDATE)):  # fmt: skip
         log.channel(ch, schema)
     goals = np.asarray(s.goals, dtype=float)
     radii = np.asarray(s.radii, dtype=float)
+    gl, rl, vl = goals.tolist(), radii.tolist(), np.asarray(s.v_pref, dtype=float).tolist()
     for k in range(T + 1):
         ns = int(round(k * dt * 1e9))
-        vel = (P[k] - P[k - 1]) / dt if k > 0 else np.zeros((n, 2))
+        vel = ((P[k] - P[k - 1]) / dt if k > 0 else np.zeros((n, 2))).tolist()
         at_goal = (rec.goal_step >= 0) & (rec.goal_step <= k)
         collided = (rec.collision_step >= 0) & (rec.collision_step <= k)
+        pk, hk = P[k].tolist(), H[k].tolist()
+        rows = []
         for i in range(n):
-            x, y, h = float(P[k, i, 0]), float(P[k, i, 1]), float(H[k, i])
+            (x, y), h = pk[i], hk[i]
             log.log(f"/robot/{i}/pose", POSE_IN_FRAME, pose_json(ns, x, y, h), ns)
-            log.log(f"/robot/{i}/state", ROBOT_STATE, {
-                "tick": k, "time": k * dt, "id": i, "position": [x, y],
-                "velocity": [float(vel[i, 0]), float(vel[i, 1])], "heading": h,
-                "goal": [float(goals[i, 0]), float(goals[i, 1])], "radius": float(radii[i]),
-                "v_pref": float(s.v_pref[i]), "active": bool(k < T and not at_goal[i] and not collided[i]),
-                "alive": True, "at_goal": bool(at_goal[i]), "collided": bool(collided[i]),
-            }, ns)  # fmt: skip
+            rows.append(state_json(k, k * dt, i, x, y, vel[i][0], vel[i][1], h, gl[i][0], gl[i][1], rl[i], vl[i],
+                                   bool(k < T and not at_goal[i] and not collided[i]), True, bool(at_goal[i]),
+                                   bool(collided[i])))  # fmt: skip
+        log.log("/world/state", FLEET_STATE, f'{{"tick":{k},"time":{k * dt!r},"robots":[{",".join(rows)}]}}', ns)
         pairs: list[tuple[int, int]] = []
         if k < T and rec.links is not None:
             for i in range(n):

@@ -41,19 +41,20 @@ class ReplayedRun:
         self.scenario = scenario_from_dict(run["scenario"], str(path))
         n = self.n = int(run["n_agents"])
         ticks = r.topics.get("/world/tick", [])
-        states = [r.topics.get(f"/robot/{i}/state", []) for i in range(n)]
-        t_end = max((m["tick"] for s in states for m in s), default=0)
+        states = r.topics.get("/world/state", [])
+        t_end = max((m["tick"] for m in states), default=0)
         P = np.zeros((t_end + 1, n, 2))
         H = np.zeros((t_end + 1, n))
         G = np.zeros((t_end + 1, n, 2))
         V = np.zeros((t_end + 1, n))
-        for i, s in enumerate(states):
-            for m in s:
-                k = m["tick"]
-                P[k, i] = m["position"]
-                H[k, i] = m["heading"]
-                G[k, i] = m["goal"]
-                V[k, i] = m["v_pref"]
+        for m in states:
+            k = m["tick"]
+            for row in m["robots"]:
+                i = row["id"]
+                P[k, i] = row["position"]
+                H[k, i] = row["heading"]
+                G[k, i] = row["goal"]
+                V[k, i] = row["v_pref"]
         goal_step = np.full(n, -1, dtype=np.int64)
         collision_step = np.full(n, -1, dtype=np.int64)
         self.lost = np.zeros(n, dtype=bool)
@@ -70,19 +71,16 @@ class ReplayedRun:
         acc = Accounting(n)
         self.late_cmds = 0
         self.cmd_age_ms: list[float] = []
-        cmd_topics = [f"/robot/{i}/cmd" for i in range(n)]
-        stats_topics = [f"/robot/{i}/stats" for i in range(n)]
-        self.links = np.full((max(len(ticks), 0), n, 0), -1, dtype=np.int64)
-        for topic, m in r.merged(cmd_topics + stats_topics):
-            if topic.endswith("/cmd"):
+        for batch in r.topics.get("/world/cmds", []):
+            for m in batch["cmds"]:
                 rec = m.get("received") or {}
                 acc.add_cmd(SimpleNamespace(**{**m, "links": tuple(m["links"])}))
                 if rec.get("late"):
                     self.late_cmds += 1
                 if rec.get("age_ms") is not None:
                     self.cmd_age_ms.append(float(rec["age_ms"]))
-            else:
-                acc.set_stats(SimpleNamespace(**m))
+        for _, m in r.merged([f"/robot/{i}/stats" for i in range(n)]):
+            acc.set_stats(SimpleNamespace(**m))
         for m in ticks:
             k = m["tick"]
             deciding = np.zeros(n, dtype=bool)
