@@ -171,16 +171,18 @@ class LiveSink(Protocol):
 class McapLog:
     """A thread-safe MCAP writer of JSON messages: one channel per topic, one schema per name.
 
-    With ``threaded``, messages are queued and encoded and written by a writer thread, in the order they
-    were submitted (callers keep their own order by submitting under their own locks); :meth:`job` queues a
-    function that runs on that thread (it may call :meth:`write`). Without, everything happens in the caller.
-    ``cpu_s`` is the recording's own cost: the callers' time in :meth:`log` / :meth:`job` plus the writer
-    thread's CPU time.
+    ``mode``: ``"inline"`` writes in the caller; ``"deferred"`` queues messages (and :meth:`job` functions)
+    and writes them, in submission order, when the owner calls :meth:`run_pending` at a moment it would
+    otherwise wait (the world: while its robots decide); ``"threaded"`` drains the same queue on a writer
+    thread. Callers keep their own order by submitting under their own locks. ``cpu_s`` is the recording's
+    own cost: the callers' time in :meth:`log` / :meth:`job`, plus the CPU time spent writing.
     """
 
     def __init__(
-        self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca", threaded: bool = False
+        self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca", mode: str = "inline"
     ) -> None:
+        if mode not in ("inline", "deferred", "threaded"):
+            raise ValueError(f"mode must be inline, deferred or threaded, got {mode!r}")
         self.path = None if path is None else Path(path)
         self._file: Any = None
         self._w: Any = _NullWriter()
@@ -203,8 +205,10 @@ class McapLog:
         self._q: queue.SimpleQueue[Any] | None = None
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None
-        if threaded:
+        self._pending_lock = threading.Lock()
+        if mode != "inline":
             self._q = queue.SimpleQueue()
+        if mode == "threaded":
             self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
             self._thread.start()
 
@@ -269,6 +273,27 @@ class McapLog:
             self._q.put((fn, args))
         self.caller_s += time.perf_counter() - t0
 
+    def run_pending(self) -> None:
+        """Deferred mode: write everything queued so far, here and now."""
+        if self._q is None or self._thread is not None:
+            return
+        c0 = time.thread_time()
+        with self._pending_lock:
+            while True:
+                try:
+                    item = self._q.get_nowait()
+                except queue.Empty:
+                    break
+                if item is None:
+                    continue
+                fn, args = item
+                try:
+                    fn(*args)
+                except Exception as e:  # keep going: a bad message must not lose the rest of the recording
+                    if self.error is None:
+                        self.error = e
+        self.writer_cpu_s += time.thread_time() - c0
+
     def _drain(self) -> None:
         assert self._q is not None
         c0 = time.thread_time()
@@ -285,8 +310,10 @@ class McapLog:
             self.writer_cpu_s = time.thread_time() - c0
 
     def flush(self) -> None:
-        """Wait until every queued message is written."""
-        if self._q is not None and self._thread is not None and self._thread.is_alive():
+        """Wait until every queued message is written (deferred: write them now)."""
+        if self._thread is None:
+            self.run_pending()
+        elif self._q is not None and self._thread.is_alive():
             done = threading.Event()
             self._q.put((done.set, ()))
             done.wait()
@@ -302,6 +329,8 @@ class McapLog:
         if self._thread is not None and self._q is not None and not self.closed:
             self._q.put(None)
             self._thread.join()  # waiting, not working: the writer's CPU is counted on its side
+        elif not self.closed:
+            self.run_pending()
         t0 = time.perf_counter()
         with self._lock:
             if self.closed:
@@ -527,9 +556,11 @@ def event_json(ns: int, kind: str, robot: int, tick: int, message: str, step: in
 class WorldRecorder:
     """What :class:`~dmca.sim_world.world_node.WorldNode` records (see the module docstring).
 
-    The world's threads only copy what they hand over; encoding and writing happen on the recorder's writer
-    thread (``threaded``, the default), in the order the world handed things over. Commands are buffered as
-    they arrive and written as one ``/world/cmds`` message per tick, just before that tick's record."""
+    The world's threads only copy what they hand over; encoding and writing happen when the world calls
+    :meth:`run_pending` (``mode="deferred"``, the default: right after it sent a tick's senses, while its
+    robots decide), in the order the world handed things over. Commands are buffered as they arrive and
+    written as one ``/world/cmds`` message per tick, just before that tick's record. (A writer thread,
+    ``mode="threaded"``, costs the same CPU but competes for the GIL with the world's own critical path.)"""
 
     def __init__(
         self,
@@ -539,11 +570,11 @@ class WorldRecorder:
         dt: float,
         realtime: bool,
         live: LiveSink | None = None,
-        threaded: bool = True,
+        mode: str = "deferred",
     ) -> None:
         from dmca.sim_world.scenario_io import scenario_to_dict
 
-        self.log = McapLog(path, live=live, threaded=threaded)
+        self.log = McapLog(path, live=live, mode=mode)
         self.n = int(scenario.n_agents)
         self.dt = float(dt)
         self.realtime = bool(realtime)
@@ -579,6 +610,10 @@ class WorldRecorder:
     def cpu_s(self) -> float:
         """The recording's own cost so far, seconds (see :class:`McapLog`)."""
         return self.log.cpu_s
+
+    def run_pending(self) -> None:
+        """Write what was handed over so far (deferred mode; call when the world would wait anyway)."""
+        self.log.run_pending()
 
     # -- inputs -------------------------------------------------------------------------------------------
     def cmd(self, cmd: Any, world_tick: int, late: bool, age_ms: float | None) -> None:

@@ -387,6 +387,8 @@ class WorldNode:
             with self._cond:
                 self._sense_sent_at = {k: time.monotonic()}
             self._publish_senses()
+            if self.recorder is not None:
+                self.recorder.run_pending()  # the robots are deciding: write the recording meanwhile
             if args.mode == "lockstep":
                 cmds = self._collect_lockstep(k, deciding)
                 fresh = set(cmds)
