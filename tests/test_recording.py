@@ -128,7 +128,7 @@ def test_launch_recording_reads_back(tmp_path: Path):
 
 
 def _scenario(path: Path) -> Path:
-    """0 and 1 meet head-on (straight: a collision); 2 arrives quickly; 3 has far to go (it is killed)."""
+    """0 and 1 meet head-on (straight, no safety layer: a collision); 2 arrives quickly; 3 has far to go."""
     path.write_text(json.dumps({"name": "events", "max_steps": 80, "obstacles": [], "agents": [
         {"start": [-4.0, 0.0], "goal": [5.0, 0.0], "radius": 0.3},
         {"start": [4.0, 0.0], "goal": [-5.0, 0.0], "radius": 0.3},
@@ -148,7 +148,7 @@ def test_events_lost_robot_and_agent_record(tmp_path: Path):
                            "--startup-timeout", "120", "--deadline-ms", "10000"])  # fmt: skip
         for i in range(4):
             extra = ["--record", str(own)] if i == 2 else []
-            fleet.start_agent(i, agent_args("straight", "none", None, 300.0, extra))
+            fleet.start_agent(i, agent_args("straight", "none", None, 300.0, extra, safety="none"))
         t0 = time.monotonic()
         while fleet.last_tick < 10:
             assert time.monotonic() - t0 < 150, "\n".join(fleet.world_lines[-10:])
@@ -191,23 +191,21 @@ def test_events_lost_robot_and_agent_record(tmp_path: Path):
 
 
 def test_safety_fields_of_a_cmd_flow_into_the_recording(tmp_path: Path):
-    """A Cmd with more fields (the safety layer's) is recorded whole and its overrides become events."""
+    """Every Cmd field is recorded (the safety layer's included) and its overrides become events."""
     from dmca.sim_world.scenarios import build
-
-    @dataclasses.dataclass(frozen=True)
-    class SafeCmd(Cmd):
-        safety_override: bool = False
-        safety_fallback: bool = False
 
     scen = build("circle", n=2, radius=None, trial=0)
     rec = WorldRecorder(tmp_path / "x.mcap", scen, {}, 0.1, realtime=False)
-    rec.cmd(SafeCmd(id=0, tick=0, action=2, speed=1.0, dpsi=0.0, safety_override=True), 0, False, 1.5)
-    rec.cmd(SafeCmd(id=1, tick=0, action=2, speed=1.0, dpsi=0.0), 0, False, 1.0)
+    rec.cmd(Cmd(id=0, tick=0, action=2, speed=1.0, dpsi=0.0, safety_override=True, safety_fallback=True), 0, False,
+            1.5)  # fmt: skip
+    rec.cmd(Cmd(id=1, tick=0, action=2, speed=1.0, dpsi=0.0), 0, False, 1.0)
     rec.close()
     r = read_recording(tmp_path / "x.mcap")
-    c0 = r.topics["/world/cmds"][0]["cmds"][0]
-    assert c0["safety_override"] is True and c0["safety_fallback"] is False and c0["received"]["age_ms"] == 1.5
-    assert [(e["kind"], e["robot"]) for e in r.topics["/world/events"]] == [("safety_override", 0)]
+    c0, c1 = r.topics["/world/cmds"][0]["cmds"]
+    assert set(c0) == {f.name for f in dataclasses.fields(Cmd)} | {"received"}
+    assert c0["safety_override"] is True and c1["safety_override"] is False and c0["received"]["age_ms"] == 1.5
+    assert [(e["kind"], e["robot"]) for e in r.topics["/world/events"]] == [("safety_override", 0),
+                                                                             ("safety_fallback", 0)]
 
 
 def test_replay_bad_input_is_one_line(tmp_path: Path):

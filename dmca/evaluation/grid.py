@@ -99,6 +99,9 @@ def make_row(cell: Cell, scen: Scenario, metrics: list[TrialMetrics], seed: int,
         "agent_time_to_goal": _clean(agg.agent_time_to_goal),
         "broadcast_links_per_agent": _clean(agg.broadcast_links_per_agent),
         "links_vs_broadcast": _clean(agg.links_vs_broadcast),
+        "safety": "orca" if cell.policy.safety else "none",
+        "overrides_per_1000": _clean(agg.overrides_per_1000),
+        "fallbacks_per_1000": _clean(agg.fallbacks_per_1000),
         "max_steps": int(scen.max_steps),
         "n_obstacles": scen.n_obstacles,
         "seed": seed,
@@ -215,6 +218,8 @@ def run_cell(cell: Cell, policy: Policy, trials: int, seed: int = 0, first_trial
     metrics = [trial_metrics(r) for r in records]
     row = make_row(cell, scens[0], metrics, seed, first_trial, wall)
     row["jitter"] = jitter
+    # collisions at the first step happen before any decision could avoid them (starts inside the horizon)
+    row["first_tick_collisions"] = int(sum(int((r.collision_step == 1).sum()) for r in records))
     if record_dir is not None:
         from dmca.sim_world.dynamics import DT
         from dmca.sim_world.recording import record_episode

@@ -10,6 +10,7 @@ as the world did, so ``dmca replay run.mcap --json`` prints what the world wrote
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -25,6 +26,7 @@ class ReplayedRun:
     """A world recording read back: the episode's arrays and the world's accounting, rebuilt."""
 
     def __init__(self, path: str | Path) -> None:
+        from dmca.protocol import Cmd, Stats
         from dmca.sim_world.accounting import Accounting
         from dmca.sim_world.engine import EpisodeRecord
         from dmca.sim_world.recording import read_recording
@@ -71,16 +73,17 @@ class ReplayedRun:
         acc = Accounting(n)
         self.late_cmds = 0
         self.cmd_age_ms: list[float] = []
+        cmd_defaults, stats_defaults = _defaults(Cmd), _defaults(Stats)  # recordings made before a field existed
         for batch in r.topics.get("/world/cmds", []):
             for m in batch["cmds"]:
                 rec = m.get("received") or {}
-                acc.add_cmd(SimpleNamespace(**{**m, "links": tuple(m["links"])}))
+                acc.add_cmd(SimpleNamespace(**{**cmd_defaults, **m, "links": tuple(m["links"])}))
                 if rec.get("late"):
                     self.late_cmds += 1
                 if rec.get("age_ms") is not None:
                     self.cmd_age_ms.append(float(rec["age_ms"]))
         for _, m in r.merged([f"/robot/{i}/stats" for i in range(n)]):
-            acc.set_stats(SimpleNamespace(**m))
+            acc.set_stats(SimpleNamespace(**{**stats_defaults, **m}))
         for m in ticks:
             k = m["tick"]
             deciding = np.zeros(n, dtype=bool)
@@ -133,6 +136,17 @@ class ReplayedRun:
             collision_step=rec.collision_step, links=links, n_links=self.acc.links, lost_step=self.lost_step,
             links_per_tick=np.asarray(self.acc.links_per_tick[:T], dtype=np.int64),
         )  # fmt: skip
+
+
+def _defaults(cls: type) -> dict[str, Any]:
+    """The default of every field of a message class that has one."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = f.default
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = f.default_factory()
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

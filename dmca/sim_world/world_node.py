@@ -637,6 +637,7 @@ def build_summary(
         "policy": first.policy if first else meta["policy"],
         "comm": first.comm if first else meta["comm"],
         "model": first.model if first else meta["model"],
+        "safety": {"mode": first.safety if first else "", **acc.safety_summary()},
         "mode": meta["mode"],
         "rate_hz": meta["rate_hz"],
         "fleet": meta["fleet"],
