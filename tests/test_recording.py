@@ -321,3 +321,26 @@ def test_eval_record_writes_one_mcap_per_trial(tmp_path: Path):
     assert r.schemas["/scene"] == "foxglove.SceneUpdate"
     assert Counter(e["kind"] for e in r.topics["/world/events"]) == {"collision": 2, "goal": 1}
     assert r.metadata["run"]["outcomes"][:3] == ["collision", "collision", "goal"]
+
+
+def test_realtime_recording_is_on_wall_time(tmp_path: Path):
+    scen = _scenario(tmp_path / "events.json")
+    out = tmp_path / "rt"
+    fleet = Fleet(out, fleet="rec-realtime", echo_world=False)
+    t_start = time.time_ns()
+    try:
+        fleet.start_world(["--scenario", str(scen), "--out", str(out), "--progress-every", "0", "--mode", "realtime",
+                           "--rate", "10", "--max-steps", "15", "--startup-timeout", "120"])  # fmt: skip
+        for i in range(4):
+            fleet.start_agent(i, agent_args("straight", "none", None, 300.0, safety="none"))
+        assert fleet.wait_world(timeout=180) == 0, "\n".join(fleet.world_lines[-30:])
+    finally:
+        fleet.stop_all(grace=5.0)
+    s = assert_replay_equals_summary(out, out / "run.mcap")
+    r = read_recording(out / "run.mcap")
+    assert r.metadata["run"]["clock"] == "wall" and s["mode"] == "realtime"
+    ticks = r.log_times["/world/tick"]
+    assert len(ticks) == s["ticks"] == 15
+    assert t_start < ticks[0] < ticks[-1] < time.time_ns()
+    gaps = [b - a for a, b in zip(ticks, ticks[1:])]
+    assert 0.05e9 < sorted(gaps)[len(gaps) // 2] < 0.2e9  # 10 Hz on the wall clock
