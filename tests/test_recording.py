@@ -48,6 +48,24 @@ def raw_messages(path: Path) -> tuple[dict[str, str], list[tuple[str, int, dict]
     return schemas, msgs
 
 
+def assert_messages_match_their_schemas(path: Path) -> int:
+    """Every message of the file validates against its channel's JSON schema; returns how many."""
+    jsonschema = pytest.importorskip("jsonschema")
+    n = 0
+    validators: dict[int, object] = {}
+    with open(path, "rb") as f:
+        for schema, channel, message in mcap_reader.make_reader(f).iter_messages(log_time_order=False):
+            assert schema is not None and schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            v = validators.get(schema.id)
+            if v is None:
+                d = json.loads(schema.data)
+                jsonschema.Draft202012Validator.check_schema(d)
+                v = validators[schema.id] = jsonschema.Draft202012Validator(d)
+            v.validate(json.loads(message.data))
+            n += 1
+    return n
+
+
 def assert_replay_equals_summary(out: Path, rec: Path) -> dict:
     s = json.loads((out / "summary.json").read_text())
     p = cli("replay", str(rec), "--json")
@@ -113,6 +131,7 @@ def test_launch_recording_reads_back(tmp_path: Path):
         assert len(ents["links"]["lines"][0]["points"]) == 2 * tk["links_made"]
     final = {e["id"]: e for e in scenes[-1][1]["entities"]}
     assert [final[f"robot/{i}"]["metadata"][0]["value"] for i in range(n)] == s["outcomes"]
+    assert assert_messages_match_their_schemas(rec) == len(msgs)
     # dmca replay: the same numbers as summary.json, from the recording alone
     assert_replay_equals_summary(tmp_path, rec)
     p = cli("replay", str(rec))
@@ -177,6 +196,8 @@ def test_events_lost_robot_and_agent_record(tmp_path: Path):
     assert all(m["alive"] == (m["tick"] < pa[3]["lost_step"]) for m in st3 if m["tick"] != pa[3]["lost_step"])
     assert_replay_equals_summary(out, out / "run.mcap")
     # robot 2's own recording: one cmd and one pose per decision it made, as the world counted them
+    assert_messages_match_their_schemas(out / "run.mcap")
+    assert_messages_match_their_schemas(own)
     a = read_recording(own)
     assert a.metadata["agent"]["id"] == 2 and a.metadata["final"]["decisions"] == pa[2]["decisions"]
     assert a.schemas["/robot/2/pose"] == "foxglove.PoseInFrame"
@@ -315,6 +336,7 @@ def test_eval_record_writes_one_mcap_per_trial(tmp_path: Path):
     assert p.returncode == 0, p.stderr[-2000:]
     files = sorted((tmp_path / "rec").rglob("*.mcap"))
     assert [f.name for f in files] == ["trial_0.mcap", "trial_1.mcap"]
+    assert assert_messages_match_their_schemas(files[0]) > 0
     r = read_recording(files[0])
     T = len(r.topics["/world/tick"])
     assert all(len(r.topics[f"/robot/{i}/pose"]) == T + 1 for i in range(4))

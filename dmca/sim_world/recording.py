@@ -119,7 +119,8 @@ WORLD_TICK = _obj({
     "links": _ARR(_ARR(_INT)),
 }, "dmca.WorldTick", True)  # fmt: skip
 
-_WIRE_JSON = {"int": _INT, "float": _NUM, "ints": _ARR(_INT), "bool": _BOOL, "str": _STR, "floats": _ARR(_NUM)}
+_WIRE_JSON = {"int": _INT, "float": _NUM, "ints": _ARR(_INT), "bool": _BOOL, "str": _STR,
+              "floats": {"type": "array", "description": "numbers, or rows of numbers for a 2-D field"}}
 
 
 def message_schema(cls: type, title: str, extra: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -513,7 +514,8 @@ def cmd_schema() -> dict[str, Any]:
     """dmca.Cmd: every field of :class:`~dmca.protocol.Cmd`, plus how the world received it."""
     from dmca.protocol import Cmd
 
-    return message_schema(Cmd, "dmca.Cmd", {"received": _obj({"late": _BOOL, "age_ms": _NUM, "world_tick": _INT})})
+    received = _obj({"late": _BOOL, "age_ms": {"type": ["number", "null"]}, "world_tick": _INT})
+    return message_schema(Cmd, "dmca.Cmd", {"received": received})
 
 
 def cmds_schema() -> dict[str, Any]:
