@@ -433,6 +433,10 @@ def _p3(x: float, y: float, z: float, yaw: float = 0.0) -> str:
 
 
 _ZERO = '{"sec":0,"nsec":0}'
+# every primitive list of a SceneEntity is written, empty where unused (viewers need not fill defaults)
+_NONE_OF_ROBOT = '"cubes":[],"lines":[],"triangles":[],"models":[],'
+_NONE_OF_LINKS = '"arrows":[],"cubes":[],"spheres":[],"cylinders":[],"triangles":[],"texts":[],"models":[],'
+_NONE_OF_OBSTACLES = '"arrows":[],"cubes":[],"spheres":[],"lines":[],"triangles":[],"texts":[],"models":[],'
 
 
 @functools.lru_cache(maxsize=4096)
@@ -444,7 +448,8 @@ def _robot_static(rid: int, r: float, st: str) -> tuple[str, str, str, str]:
             f'"arrows":[{{"pose":',
             f',"shaft_length":{0.7 * r!r},"shaft_diameter":0.08,"head_length":{0.3 * r + 0.05!r},'
             f'"head_diameter":0.16,"color":{_color("link")}}}],"spheres":[{{"pose":',
-            f',"size":{{"x":0.2,"y":0.2,"z":0.2}},"color":{_color(st, 0.5)}}}],"texts":[{{"pose":')  # fmt: skip
+            f',"size":{{"x":0.2,"y":0.2,"z":0.2}},"color":{_color(st, 0.5)}}}],{_NONE_OF_ROBOT}'
+            '"texts":[{"pose":')  # fmt: skip
 
 
 def scene_json(
@@ -481,7 +486,7 @@ def scene_json(
         for i, j in links
     )
     ents.append(
-        f'{head}links{mid}"metadata":[{{"key":"links","value":"{len(links)}"}}],"lines":[{{"type":2,'
+        f'{head}links{mid}"metadata":[{{"key":"links","value":"{len(links)}"}}],{_NONE_OF_LINKS}"lines":[{{"type":2,'
         f'"pose":{{"position":{{"x":0.0,"y":0.0,"z":0.0}},"orientation":{_Q0}}},"thickness":0.04,'
         f'"scale_invariant":false,"points":[{pts}],"color":{_color("link", 0.7)},"colors":[],"indices":[]}}]}}'
     )  # fmt: skip
@@ -491,7 +496,7 @@ def scene_json(
             f'"top_scale":1.0,"color":{_color("obstacle", 0.9)}}}'
             for c, r in zip(obstacles[0], obstacles[1])
         )  # fmt: skip
-        ents.append(f'{head}obstacles{mid}"metadata":[],"cylinders":[{cyl}]}}')
+        ents.append(f'{head}obstacles{mid}"metadata":[],{_NONE_OF_OBSTACLES}"cylinders":[{cyl}]}}')
     return f'{{"deletions":[],"entities":[{",".join(ents)}]}}'
 
 
