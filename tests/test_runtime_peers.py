@@ -207,8 +207,10 @@ def test_three_sim_robots_without_a_world(tmp_path: Path, capsys):
     robots = {  # id: (start, heading, policy args)
         0: ("0,0", 0.0, ["--policy", "orca"]),
         1: ("6,0", math.pi, ["--policy", "orca"]),
-        2: ("3,3", -math.pi / 2, ["--policy", "dmca", "--model", "untrained", "--comm", "distance:6"]),
+        2: ("3,3", -math.pi / 2, ["--policy", "dmca", "--model", "untrained", "--comm", "distance:6",
+                                  "--record", str(tmp_path / "robot2.mcap")]),
     }
+    t_start = time.time_ns()
     goals = {0: (6.0, 0.5), 1: (0.0, -0.5), 2: (3.0, -3.0)}
     procs: dict[int, Any] = {}
     try:
@@ -291,6 +293,15 @@ def test_three_sim_robots_without_a_world(tmp_path: Path, capsys):
         fleet.stop_all(grace=5.0)
     for i in (0, 2):  # SIGTERM: a clean exit
         assert procs[i].returncode == 0, (tmp_path / f"logs/agent_{i}.log").read_text()[-2000:]
+    # robot 2 recorded its own decisions (dmca agent --record), on the wall clock (peer sensing)
+    from dmca.sim_world.recording import read_recording
+
+    r = read_recording(tmp_path / "robot2.mcap")
+    cmds = r.topics["/robot/2/cmd"]
+    assert len(cmds) == r.metadata["final"]["decisions"] == len(r.topics["/robot/2/pose"]) >= 5
+    assert sum(c["replies_received"] for c in cmds) >= 5 and {p for c in cmds for p in c["links"]} <= {0, 1}
+    assert all(t_start < t < time.time_ns() for t in r.log_times["/robot/2/cmd"])
+    assert r.topics["/robot/2/mission"][0]["goal"] == [3.0, -3.0] and r.metadata["agent"]["sensing"] == "peers"
 
 
 def _odom(x: float, y: float, yaw: float, v: float, w: float, stamp: float) -> bytes:
