@@ -17,7 +17,8 @@ topic                  schema                    what, when
                                                  one message per tick (those received since the last):
                                                  all fields of :class:`~dmca.protocol.Cmd` (so new
                                                  fields flow in), plus how the world received it
-``/robot/i/stats``     dmca.Stats                every stats reply the world got (the last one counts)
+``/robot/i/stats``     dmca.Stats                the stats replies the world took (each one that differs
+                                                 from the robot's previous; the last one counts)
 ``/world/tick``        dmca.WorldTick            per tick: robots deciding, deadline misses, links
 ``/world/events``      foxglove.Log (+ fields)   goal, collision, robot lost, deadline miss, safety
                                                  override / fallback (when the Cmd has those fields)
@@ -594,6 +595,7 @@ class WorldRecorder:
         self._lost = np.zeros(self.n, dtype=bool)
         self._buf: list[tuple[Any, int, bool, float | None, int]] = []
         self._buf_lock = threading.Lock()
+        self._last_stats: dict[int, dict[str, Any]] = {}
         self.log.metadata("run", {
             "recording_version": RECORDING_VERSION, "dt": self.dt, "clock": "wall" if realtime else "sim",
             "n_agents": self.n, "scenario": scenario_to_dict(scenario), **run_meta,
@@ -654,7 +656,13 @@ class WorldRecorder:
                     self.log.write("/world/events", LOG, _dumps(ev), ns)
 
     def stats(self, st: Any, world_tick: int) -> None:
-        self.log.log(f"/robot/{st.id}/stats", self._stats_schema, fields_json(st), self.ns(world_tick))
+        """A stats reply the world took; one equal to the robot's last recorded reply is not written again
+        (the world polls them while it waits for its robots)."""
+        d = fields_json(st)
+        if self._last_stats.get(st.id) == d:
+            return
+        self._last_stats[st.id] = d
+        self.log.log(f"/robot/{st.id}/stats", self._stats_schema, d, self.ns(world_tick))
 
     def event(self, kind: str, robot: int, tick: int, message: str, step: int | None = None) -> None:
         ns = self.ns(tick)
