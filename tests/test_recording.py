@@ -246,6 +246,41 @@ def test_replay_bad_input_is_one_line(tmp_path: Path):
     assert p.returncode == 2 and "not a dmca world recording" in p.stderr and "Traceback" not in p.stderr
 
 
+def test_a_recording_cut_short_still_replays_up_to_the_cut(tmp_path: Path):
+    """The world killed mid-run leaves a file without its end: replay reads what is complete."""
+    import numpy as np
+
+    from dmca.sim_world.engine import BatchedEngine
+    from dmca.sim_world.scenarios import build
+
+    scen = build("circle", n=3, radius=None, trial=0)
+    e = BatchedEngine([scen])
+    path = tmp_path / "run.mcap"
+    rec = WorldRecorder(path, scen, {"scenario_source": "circle", "policy": "straight", "comm": "none", "model": "",
+                                     "mode": "lockstep", "rate_hz": None, "fleet": "x", "trial": 0,
+                                     "max_steps": 500, "scenario_name": scen.name}, 0.1, False,
+                        chunk_size=2048)  # fmt: skip
+    alive = np.ones(3, dtype=bool)
+    for k in range(40):
+        for i in range(3):
+            rec.cmd(Cmd(id=i, tick=k, action=2, speed=1.0, dpsi=0.0), k, False, 1.0)
+        rec.tick(k, e, alive, alive, ~alive, [], 0)
+        e.apply(np.arange(3), np.ones(3), np.zeros(3))
+        rec.stepped(k, e)
+        rec.run_pending()
+    rec.close()
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    r = read_recording(cut)
+    assert r.truncated and 5 < len(r.topics["/world/tick"]) < 40
+    assert [m["tick"] for m in r.topics["/world/tick"]] == list(range(len(r.topics["/world/tick"])))
+    p = cli("replay", str(cut), "--json", timeout=60)
+    assert p.returncode == 0 and "is cut short" in p.stderr, p.stderr
+    s = json.loads(p.stdout)
+    assert s["interrupted"] is True and s["n_agents"] == 3 and s["per_agent"][0]["decisions"] >= 5
+
+
 def _ws_connect(port: int) -> socket.socket:
     s = socket.create_connection(("127.0.0.1", port), timeout=10)
     key = base64.b64encode(os.urandom(16)).decode()

@@ -181,7 +181,8 @@ class McapLog:
     """
 
     def __init__(
-        self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca", mode: str = "inline"
+        self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca", mode: str = "inline",
+        chunk_size: int = 1 << 20,
     ) -> None:
         if mode not in ("inline", "deferred", "threaded"):
             raise ValueError(f"mode must be inline, deferred or threaded, got {mode!r}")
@@ -193,7 +194,7 @@ class McapLog:
 
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-            self._w = Writer(self._file, compression=CompressionType.ZSTD)
+            self._w = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile=PROFILE, library=library)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -579,10 +580,12 @@ class WorldRecorder:
         realtime: bool,
         live: LiveSink | None = None,
         mode: str = "deferred",
+        chunk_size: int = 256 << 10,
     ) -> None:
         from dmca.sim_world.scenario_io import scenario_to_dict
 
-        self.log = McapLog(path, live=live, mode=mode)
+        # chunks of 256 kB: a world killed mid-run loses at most the last few ticks of its recording
+        self.log = McapLog(path, live=live, mode=mode, chunk_size=chunk_size)
         self.n = int(scenario.n_agents)
         self.dt = float(dt)
         self.realtime = bool(realtime)
@@ -841,6 +844,8 @@ class Recording:
     log_times: dict[str, list[int]]
     sequences: dict[str, list[int]]
     """topic -> the messages' sequence numbers (the order they were written across the whole file)"""
+    truncated: bool = False
+    """The file was cut short (its writer did not close it): what it holds up to the cut."""
 
     def merged(self, topics: list[str]) -> list[tuple[str, dict[str, Any]]]:
         """The messages of several topics as (topic, message), in the order they were written."""
@@ -852,7 +857,8 @@ class Recording:
 def read_recording(path: str | Path, topics: list[str] | None = None) -> Recording:
     """Every JSON message of an MCAP file (optionally only ``topics``), in the order they were written.
 
-    Raises :class:`~dmca.errors.UserError` for a missing or unreadable file."""
+    A file cut short (its writer was killed) is read record by record up to where it ends
+    (``Recording.truncated``). Raises :class:`~dmca.errors.UserError` for a missing or unreadable file."""
     from mcap.exceptions import McapError
     from mcap.reader import make_reader
 
@@ -864,24 +870,38 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
     rows: dict[str, list[tuple[int, int, dict[str, Any]]]] = {}
     schemas: dict[str, str] = {}
     meta: dict[str, dict[str, Any]] = {}
+    want = None if topics is None else set(topics)
+
+    def add(topic: str, encoding: str, seq: int, log_time: int, data: bytes) -> None:
+        if encoding == "json" and (want is None or topic in want):
+            rows.setdefault(topic, []).append((seq, log_time, json.loads(data)))
+
+    def add_meta(name: str, m: dict[str, str]) -> None:
+        meta[name] = json.loads(m["json"]) if "json" in m else dict(m)
+
+    truncated = False
     try:
         with open(p, "rb") as f:
             reader = make_reader(f)
+            summary = reader.get_summary()
+            if summary is None:
+                raise McapError("no summary section")
             for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=False):
                 schemas[channel.topic] = schema.name if schema is not None else ""
-                if channel.message_encoding != "json":
-                    continue
-                rows.setdefault(channel.topic, []).append(
-                    (message.sequence, message.log_time, json.loads(message.data))
-                )
+                add(channel.topic, channel.message_encoding, message.sequence, message.log_time, message.data)
             for m in reader.iter_metadata():
-                meta[m.name] = json.loads(m.metadata["json"]) if "json" in m.metadata else dict(m.metadata)
-            summary = reader.get_summary()
-            if summary is not None:
-                for ch in summary.channels.values():
-                    schemas.setdefault(ch.topic, summary.schemas[ch.schema_id].name if ch.schema_id else "")
-    except (McapError, ValueError, KeyError, OSError, EOFError) as e:
-        raise UserError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {str(e)[:200]})") from None
+                add_meta(m.name, m.metadata)
+            for ch in summary.channels.values():
+                schemas.setdefault(ch.topic, summary.schemas[ch.schema_id].name if ch.schema_id else "")
+    except (McapError, ValueError, KeyError, OSError, EOFError, AssertionError) as e:
+        rows.clear()
+        schemas.clear()
+        meta.clear()
+        truncated = True
+        try:
+            _read_stream(p, add, add_meta, schemas)
+        except (McapError, ValueError, KeyError, OSError, EOFError, AssertionError):
+            raise UserError(f"{p}: not a readable MCAP recording ({type(e).__name__}: {str(e)[:200]})") from None
     out: dict[str, list[dict[str, Any]]] = {}
     times: dict[str, list[int]] = {}
     seqs: dict[str, list[int]] = {}
@@ -890,7 +910,39 @@ def read_recording(path: str | Path, topics: list[str] | None = None) -> Recordi
         out[topic] = [x[2] for x in r]
         times[topic] = [x[1] for x in r]
         seqs[topic] = [x[0] for x in r]
-    return Recording(path=p, metadata=meta, topics=out, schemas=schemas, log_times=times, sequences=seqs)
+    return Recording(path=p, metadata=meta, topics=out, schemas=schemas, log_times=times, sequences=seqs,
+                     truncated=truncated)  # fmt: skip
+
+
+def _read_stream(p: Path, add: Any, add_meta: Any, schemas: dict[str, str]) -> None:
+    """Record by record from the start, up to where a cut-short file ends (what is complete is kept)."""
+    from mcap.records import Channel, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+
+    with open(p, "rb") as f:
+        if f.read(8) != b"\x89MCAP0\r\n":
+            raise ValueError("no MCAP magic")
+        f.seek(0)
+        names: dict[int, str] = {}
+        chans: dict[int, tuple[str, str]] = {}
+        it = iter(StreamReader(f).records)
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                return
+            except Exception:  # the cut: keep what came before
+                return
+            if isinstance(rec, Schema):
+                names[rec.id] = rec.name
+            elif isinstance(rec, Channel):
+                chans[rec.id] = (rec.topic, rec.message_encoding)
+                schemas[rec.topic] = names.get(rec.schema_id, "")
+            elif isinstance(rec, Message) and rec.channel_id in chans:
+                topic, enc = chans[rec.channel_id]
+                add(topic, enc, rec.sequence, rec.log_time, rec.data)
+            elif isinstance(rec, Metadata):
+                add_meta(rec.name, rec.metadata)
 
 
 __all__ = [

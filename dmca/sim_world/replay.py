@@ -39,7 +39,8 @@ class ReplayedRun:
         self.path = Path(path)
         self.run = run
         self.final: dict[str, Any] = r.metadata.get("final") or {}
-        self.complete = bool(self.final)
+        self.complete = bool(self.final) and not r.truncated
+        self.truncated = r.truncated
         self.scenario = scenario_from_dict(run["scenario"], str(path))
         n = self.n = int(run["n_agents"])
         ticks = r.topics.get("/world/tick", [])
@@ -164,7 +165,8 @@ def run(args: argparse.Namespace) -> int:
         for line in _lines(s):
             print(line)
     if not r.complete:
-        print(f"dmca replay: note: {args.recording} has no final record (the run did not end cleanly); "
+        why = "is cut short" if r.truncated else "has no final record"
+        print(f"dmca replay: note: {args.recording} {why} (the run did not end cleanly): its summary up to there, "
               "counted as interrupted", file=sys.stderr)  # fmt: skip
     if args.npz:
         try:
