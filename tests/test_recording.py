@@ -401,3 +401,26 @@ def test_realtime_recording_is_on_wall_time(tmp_path: Path):
     assert t_start < ticks[0] < ticks[-1] < time.time_ns()
     gaps = [b - a for a, b in zip(ticks, ticks[1:])]
     assert 0.05e9 < sorted(gaps)[len(gaps) // 2] < 0.2e9  # 10 Hz on the wall clock
+
+
+def test_an_interrupted_launch_replays_to_its_summary(tmp_path: Path):
+    argv = [sys.executable, "-m", "dmca.deploy.cli", "launch", "--scenario", "circle", "--agents", "2", "--policy",
+            "straight", "--comm", "none", "--max-steps", "100000", "--fleet", "rec-interrupt", "--out", str(tmp_path),
+            "--progress-every", "3", "--mode", "realtime", "--rate", "10"]  # fmt: skip
+    p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=ENV)
+    try:
+        assert p.stdout is not None
+        t0 = time.monotonic()
+        for line in p.stdout:
+            if "[world] tick 6/" in line:
+                break
+            assert time.monotonic() - t0 < 120, "launch did not start"
+        p.send_signal(signal.SIGINT)
+        p.wait(timeout=60)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 130
+    s = assert_replay_equals_summary(tmp_path, tmp_path / "run.mcap")
+    assert s["interrupted"] is True and s["ticks"] >= 6
