@@ -241,7 +241,7 @@ class McapLog:
 
     def write(self, topic: str, schema: dict[str, Any], data: str | bytes, log_time_ns: int,
               publish_ns: int | None = None) -> None:  # fmt: skip
-        """Write one encoded message now (on the writer thread when threaded)."""
+        """Write one encoded message now (callers of a queued log call it from :meth:`job` functions)."""
         b = data.encode() if isinstance(data, str) else data
         cid = self.channel(topic, schema)
         with self._lock:
@@ -268,7 +268,7 @@ class McapLog:
         self.write(topic, schema, obj if isinstance(obj, (str, bytes)) else _dumps(obj), ns, pub)
 
     def job(self, fn: Any, *args: Any) -> None:
-        """Run ``fn(*args)`` on the writer thread (now, when not threaded), in submission order."""
+        """Run ``fn(*args)`` where messages are written (now when inline; else queued), in submission order."""
         t0 = time.perf_counter()
         if self._q is None:
             fn(*args)

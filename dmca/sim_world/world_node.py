@@ -511,6 +511,9 @@ class WorldNode:
             rec.finish(self.engine, self.alive.copy(), summary["outcomes"], final)
         except Exception as e:  # a recording must never lose the run's results
             log.warning("recording failed: %s", e)
+        if rec.log.error is not None:
+            _say(f"[world] warning: the recording lost messages: {type(rec.log.error).__name__}: {rec.log.error}",
+                 flush=True)  # fmt: skip
         self.recording_cpu_s = rec.cpu_s
         if rec.log.path is not None:
             _say(f"[world] recorded {rec.log.path} ({rec.log.messages} messages; recording CPU {rec.cpu_s:.3f} s "
