@@ -378,6 +378,8 @@ def test_eval_record_writes_one_mcap_per_trial(tmp_path: Path):
     assert r.schemas["/scene"] == "foxglove.SceneUpdate"
     assert Counter(e["kind"] for e in r.topics["/world/events"]) == {"collision": 2, "goal": 1}
     assert r.metadata["run"]["outcomes"][:3] == ["collision", "collision", "goal"]
+    p = cli("replay", str(files[0]), timeout=60)  # not a world recording: one line, exit 2
+    assert p.returncode == 2 and "a dmca eval trial" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_realtime_recording_is_on_wall_time(tmp_path: Path):

@@ -26,16 +26,26 @@ class ReplayedRun:
     """A world recording read back: the episode's arrays and the world's accounting, rebuilt."""
 
     def __init__(self, path: str | Path) -> None:
-        from dmca.protocol import Cmd, Stats
-        from dmca.sim_world.accounting import Accounting
-        from dmca.sim_world.engine import EpisodeRecord
         from dmca.sim_world.recording import read_recording
-        from dmca.sim_world.scenario_io import scenario_from_dict
 
         r = read_recording(path)
         run = r.metadata.get("run")
         if not isinstance(run, dict) or "scenario" not in run:
             raise UserError(f"{path}: not a dmca world recording (no 'run' metadata)")
+        if run.get("source") == "in-process engine":
+            raise UserError(f"{path}: a dmca eval trial (in-process engine, no commands or accounting); dmca replay "
+                            "summarises the recordings of dmca world / dmca launch")  # fmt: skip
+        try:
+            self._load(path, r, run)
+        except (KeyError, TypeError, IndexError, ValueError) as e:
+            raise UserError(f"{path}: a malformed dmca world recording ({type(e).__name__}: {str(e)[:200]})") from None
+
+    def _load(self, path: str | Path, r: Any, run: dict[str, Any]) -> None:
+        from dmca.protocol import Cmd, Stats
+        from dmca.sim_world.accounting import Accounting
+        from dmca.sim_world.engine import EpisodeRecord
+        from dmca.sim_world.scenario_io import scenario_from_dict
+
         self.path = Path(path)
         self.run = run
         self.final: dict[str, Any] = r.metadata.get("final") or {}
