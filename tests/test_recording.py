@@ -182,8 +182,10 @@ def test_events_lost_robot_and_agent_record(tmp_path: Path):
     pa = {a["id"]: a for a in s["per_agent"]}
     r = read_recording(out / "run.mcap")
     ev = r.topics["/world/events"]
-    kinds = Counter((e["kind"], e["robot"]) for e in ev)
-    assert kinds == {("collision", 0): 1, ("collision", 1): 1, ("goal", 2): 1, ("lost", 3): 1}
+    kinds = Counter((e["kind"], e["robot"]) for e in ev if e["kind"] != "deadline_miss")
+    assert kinds == {("collision", 0): 1, ("collision", 1): 1, ("goal", 2): 1, ("out_of_touch", 3): 1, ("lost", 3): 1}
+    misses = Counter(e["robot"] for e in ev if e["kind"] == "deadline_miss")  # robot 3, if killed mid-tick
+    assert all(misses[i] == pa[i]["deadline_misses"] for i in range(4)) and sum(misses.values()) <= 1
     for e in ev:
         if e["kind"] == "goal":
             assert e["step"] == pa[2]["goal_step"] and e["level"] == 2

@@ -59,7 +59,12 @@ def finish(fleet: Fleet, timeout: float = 180.0, killed: tuple[int, ...] = ()) -
     for i, p in fleet.agents.items():  # SIGTERM: a clean exit (session closed), not a SIGKILL after the grace
         if i not in killed:
             assert p.returncode == 0, (i, p.returncode, (fleet.logs / f"agent_{i}.log").read_text()[-2000:])
-    return json.loads((fleet.out / "summary.json").read_text())
+    s = json.loads((fleet.out / "summary.json").read_text())
+    # the run's recording holds everything summary.json says, whatever went wrong during it
+    from dmca.sim_world.replay import ReplayedRun
+
+    assert ReplayedRun(fleet.out / "run.mcap").summary() == s
+    return s
 
 
 def test_sigkill_one_agent_mid_run(tmp_path: Path):
@@ -96,6 +101,43 @@ def test_sigkill_one_agent_mid_run(tmp_path: Path):
         P[lost_step + 1 :, victim],
         np.broadcast_to(P[lost_step + 1, victim], P[lost_step + 1 :, victim].shape),
     )
+
+
+def test_a_restarted_robot_rejoins_within_the_grace(tmp_path: Path):
+    """A robot process killed and started again (a reboot, a router that came back) is out of touch, not lost:
+    the lockstep world holds the tick, gives the new process its mission, and the run goes on to the end."""
+    n, victim = 3, 1
+    fleet = Fleet(tmp_path, fleet="fault-rejoin", echo_world=False)
+    fleet.start_world(
+        ["--scenario", "circle", "--agents", str(n), "--out", str(tmp_path), "--mode", "lockstep", "--max-steps",
+         "200", "--progress-every", "1", "--startup-timeout", "120", "--deadline-ms", "10000",
+         "--lost-grace-s", "60"],
+    )  # fmt: skip
+    args = agent_args("orca", "none", None, QUERY_TIMEOUT_MS)
+    for i in range(n):
+        fleet.start_agent(i, args)
+    try:
+        t0 = time.monotonic()
+        while fleet.last_tick < 20:
+            assert time.monotonic() - t0 < 150, "run did not start: " + "\n".join(fleet.world_lines[-10:])
+            time.sleep(0.05)
+        os.kill(fleet.agents[victim].pid, signal.SIGKILL)
+        fleet.agents[victim].wait(timeout=10)
+        t0 = time.monotonic()
+        while not any(f"robot {victim} out of touch" in x for x in fleet.world_lines):
+            assert time.monotonic() - t0 < 30, "\n".join(fleet.world_lines[-10:])
+            time.sleep(0.05)
+        held = fleet.last_tick
+        time.sleep(1.0)
+        assert fleet.last_tick <= held + 1, "lockstep went on without the robot"
+        fleet.start_agent(victim, args)  # the same robot again, a new process
+    except BaseException:
+        fleet.stop_all()
+        raise
+    s = finish(fleet, killed=(victim,))
+    assert s["agents_lost"] == 0 and s["outcomes"][victim] != "lost", s["outcomes"]
+    assert s["reconnects"] == 1 and {a["id"]: a for a in s["per_agent"]}[victim]["reconnects"] == 1
+    assert s["success_rate"] == 1.0, s["outcomes"]  # it got its mission again and arrived
 
 
 def test_reply_after_the_timeout_is_a_failure(tmp_path: Path):
@@ -145,7 +187,7 @@ def test_missed_lockstep_deadline_stops_the_robot_that_tick(tmp_path: Path):
 ROGUE = r"""
 import signal, sys, threading, time
 import msgpack, zenoh
-from dmca.protocol import Cmd, encode
+from dmca.protocol import Cmd, Sense, encode
 from dmca.protocol.zenoh_config import local_config
 
 fleet, listen, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
@@ -178,6 +220,9 @@ try:
             # a well-formed cmd on another robot's key
             other = Cmd(id=(i + 1) % n, tick=0, action=0, speed=1.0, dpsi=0.0)
             s.put(f"dmca/{fleet}/agent/{i}/cmd", encode(other))
+            # a well-formed sense from the far future: accepted, it would latch the robot on that tick
+            forged = Sense(id=i, tick=10**6, time=1e5, pos=(0.0, 0.0), vel=(0.0, 0.0), heading=0.0, radius=0.5)
+            s.put(f"dmca/{fleet}/agent/{i}/sense", encode(forged))
         time.sleep(0.02)
 finally:
     print("rogue answered", answered[0], flush=True)

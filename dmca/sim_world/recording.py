@@ -20,8 +20,9 @@ topic                  schema                    what, when
 ``/robot/i/stats``     dmca.Stats                the stats replies the world took (each one that differs
                                                  from the robot's previous; the last one counts)
 ``/world/tick``        dmca.WorldTick            per tick: robots deciding, deadline misses, links
-``/world/events``      foxglove.Log (+ fields)   goal, collision, robot lost, deadline miss, safety
-                                                 override / fallback (when the Cmd has those fields)
+``/world/events``      foxglove.Log (+ fields)   goal, collision, robot out of touch, back (reconnect)
+                                                 or lost, deadline miss, watchdog stop, safety
+                                                 override / fallback
 ``/scene``             foxglove.SceneUpdate      per tick: robots as disks with a heading arrow and a
                                                  goal marker, links as lines, colour by outcome
 =====================  ========================  ====================================================
@@ -514,7 +515,8 @@ def state_json(k: int, t: float, i: int, x: float, y: float, vx: float, vy: floa
 
 SAFETY_FIELDS = ("safety_override", "safety_fallback")
 """Boolean fields of a Cmd that, when true, also make an event (the safety layer's overrides)."""
-LEVEL = {"goal": 2, "collision": 4, "lost": 4, "deadline_miss": 3, "safety_override": 2, "safety_fallback": 3}
+LEVEL = {"goal": 2, "collision": 4, "lost": 4, "deadline_miss": 3, "safety_override": 2, "safety_fallback": 3,
+         "out_of_touch": 3, "reconnect": 2, "watchdog_stop": 3}
 
 
 def cmd_schema() -> dict[str, Any]:

@@ -72,6 +72,8 @@ class ReplayedRun:
         collision_step = np.full(n, -1, dtype=np.int64)
         self.lost = np.zeros(n, dtype=bool)
         self.lost_step = np.full(n, -1, dtype=np.int64)
+        self.watchdog_stops = np.zeros(n, dtype=np.int64)
+        self.reconnects = np.zeros(n, dtype=np.int64)
         for e in r.topics.get("/world/events", []):
             i = e.get("robot", -1)
             if e.get("kind") == "goal":
@@ -81,6 +83,10 @@ class ReplayedRun:
             elif e.get("kind") == "lost" and not self.lost[i]:
                 self.lost[i] = True
                 self.lost_step[i] = e["tick"]
+            elif e.get("kind") == "watchdog_stop":
+                self.watchdog_stops[i] += 1
+            elif e.get("kind") == "reconnect":
+                self.reconnects[i] += 1
         acc = Accounting(n)
         self.late_cmds = 0
         self.cmd_age_ms: list[float] = []
@@ -120,11 +126,13 @@ class ReplayedRun:
 
         f = self.final
         meta = {k: self.run.get(k) for k in
-                ("scenario_source", "policy", "comm", "model", "mode", "rate_hz", "fleet", "trial", "max_steps")}
+                ("scenario_source", "policy", "comm", "model", "mode", "rate_hz", "fleet", "trial", "max_steps",
+                 "cmd_timeout_ticks")}
         s = build_summary(
             rec=self.record, scenario_name=str(self.run.get("scenario_name", self.scenario.name)), meta=meta,
             acc=self.acc, lost=self.lost, lost_step=self.lost_step, late_cmds=self.late_cmds,
             world_overruns=int(f.get("world_overruns", 0)), cmd_age_ms=self.cmd_age_ms,
+            watchdog_stops=self.watchdog_stops, reconnects=self.reconnects,
             world_drops=dict(f.get("world_drops", {})), wall_s=f.get("wall_s"),
             interrupted=bool(f.get("interrupted", True)),
         )  # fmt: skip

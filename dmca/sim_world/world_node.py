@@ -9,9 +9,12 @@ Physics, sensing, collisions and metrics are the in-process :class:`~dmca.sim_wo
 2. Tick. Lockstep: publish ``sense`` for tick k to every live robot, wait for the ``cmd`` of tick k of every
    live active robot up to ``--deadline-ms``, integrate (a robot whose command missed the deadline stands
    still this tick; counted). Realtime: tick at ``--rate`` Hz and use each robot's latest command (a robot
-   whose command for this tick has not arrived is counted as a deadline miss and keeps its last command).
-3. A robot whose token vanishes (its process died) stands still from then on, is still sensed by the others
-   (as a robot that no longer answers), and is recorded ``lost``.
+   whose command for this tick has not arrived is counted as a deadline miss and keeps its last command, for
+   at most ``--cmd-timeout-ticks`` ticks: a robot whose commands stopped is stopped, counted as a watchdog stop).
+3. A robot whose token vanishes stands still, is still sensed by the others (as a robot that no longer
+   answers) and, unless its token is back within ``--lost-grace-s`` (then it gets its mission again and
+   goes on; counted as a reconnect), is recorded ``lost`` from the tick it vanished. Lockstep holds the tick
+   during the grace.
 4. At the end: query every robot's ``stats`` (served counts), cross-check the accounting, write
    ``summary.json``, ``comm_cost.md``, ``trajectories.npz`` and, if matplotlib is importable, plots.
 
@@ -76,6 +79,14 @@ class WorldNode:
             raise UserError(f"--mode must be lockstep or realtime, got {args.mode!r}")
         if not args.rate > 0:
             raise UserError("--rate must be > 0")
+        if args.max_steps is not None and args.max_steps < 1:
+            raise UserError(f"--max-steps must be >= 1, got {args.max_steps}")
+        if args.mode == "lockstep" and not args.deadline_ms > 0:
+            raise UserError(f"--deadline-ms must be > 0 ms, got {args.deadline_ms:g}")
+        if not (math.isfinite(getattr(args, "lost_grace_s", 2.0)) and getattr(args, "lost_grace_s", 2.0) >= 0):
+            raise UserError(f"--lost-grace-s must be >= 0 s, got {args.lost_grace_s:g}")
+        if getattr(args, "cmd_timeout_ticks", 2) < 1:
+            raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
         self.scenario = load_scenario_arg(args.scenario, args.agents, args.radius, args.trial)
         if args.max_steps is not None:
             self.scenario.max_steps = int(args.max_steps)
@@ -93,6 +104,12 @@ class WorldNode:
         self.ever_alive = np.zeros(self.n, dtype=bool)
         self.lost = np.zeros(self.n, dtype=bool)
         self.lost_step = np.full(self.n, -1, dtype=np.int64)
+        # A robot whose liveliness token vanished is out of touch for up to --lost-grace-s (a router restart,
+        # a reconnecting link, a restarted process) before it is declared lost.
+        self.gone_since = np.full(self.n, np.nan)
+        self.gone_tick = np.full(self.n, -1, dtype=np.int64)
+        self.reconnects = np.zeros(self.n, dtype=np.int64)
+        self.lost_grace_s = float(getattr(args, "lost_grace_s", 2.0))
         self.started = False
         self.stop = threading.Event()
         # Set by SIGINT/SIGTERM: a run whose agents die of the same signal still reports itself interrupted.
@@ -101,6 +118,8 @@ class WorldNode:
         self.misses: list[np.ndarray] = []
         self.late_cmds = 0
         self.world_overruns = 0
+        self.watchdog_stops = np.zeros(self.n, dtype=np.int64)
+        self.cmd_timeout_ticks = int(getattr(args, "cmd_timeout_ticks", 2))
         self._sense_sent_at: dict[int, float] = {}  # tick -> monotonic time its senses went out
         self.cmd_age_ms: list[float] = []  # sense sent -> command received, commands of the current tick
         self._stats_lock = threading.Lock()
@@ -153,20 +172,60 @@ class WorldNode:
             return
         if not 0 <= rid < self.n:
             return
+        resend = False
         with self._cond:
             if sample.kind == zenoh.SampleKind.DELETE:
                 if self.alive[rid]:
                     self.alive[rid] = False
                     if self.started and not self.lost[rid]:
-                        self.lost[rid] = True
-                        self.lost_step[rid] = self.tick
+                        self.gone_since[rid] = time.monotonic()
+                        self.gone_tick[rid] = self.tick
                         if self.recorder is not None:
-                            self.recorder.lost(rid, self.tick)
-                        _say(f"[world] robot {rid} lost at tick {self.tick}", flush=True)
+                            self.recorder.event("out_of_touch", rid, self.tick, f"robot {rid} out of touch at tick "
+                                                f"{self.tick}")  # fmt: skip
+                        _say(f"[world] robot {rid} out of touch at tick {self.tick} (lost if not back within "
+                             f"{self.lost_grace_s:g} s)", flush=True)
             elif not self.lost[rid]:
+                if self.started and not np.isnan(self.gone_since[rid]):
+                    self.gone_since[rid] = np.nan
+                    self.reconnects[rid] += 1
+                    if self.recorder is not None:
+                        self.recorder.event("reconnect", rid, self.tick, f"robot {rid} back at tick {self.tick}")
+                    resend = True
+                    _say(f"[world] robot {rid} back at tick {self.tick}", flush=True)
                 self.alive[rid] = True
                 self.ever_alive[rid] = True
             self._cond.notify_all()
+        if resend:  # a restarted robot process has no mission yet
+            try:
+                from dmca.protocol import encode
+
+                self.pubs_mission[rid].put(encode(self._mission(rid)))
+            except Exception as e:
+                log.debug("mission resend failed: %s", e)
+
+    def _expire_gone(self) -> None:
+        """Declare lost the robots out of touch for longer than the grace period."""
+        now = time.monotonic()
+        with self._cond:
+            for rid in np.flatnonzero(~np.isnan(self.gone_since)):
+                if now - self.gone_since[rid] >= self.lost_grace_s and not self.lost[rid]:
+                    self.lost[rid] = True
+                    self.lost_step[rid] = self.gone_tick[rid]
+                    if self.recorder is not None:
+                        self.recorder.lost(int(rid), int(self.gone_tick[rid]))
+                    self.gone_since[rid] = np.nan
+                    _say(f"[world] robot {rid} lost at tick {self.gone_tick[rid]}", flush=True)
+
+    def _wait_for_gone(self) -> None:
+        """Lockstep: hold the tick while a robot is out of touch (it is back, or lost, within the grace)."""
+        while not self.stop.is_set():
+            self._expire_gone()
+            with self._cond:
+                waiting = ~np.isnan(self.gone_since)
+                if not waiting.any():
+                    return
+                self._cond.wait(0.05)
 
     # -- stats -------------------------------------------------------------------------------------------
     def query_stats(self, ids: list[int], timeout_s: float = 1.0) -> dict[int, Any]:
@@ -326,8 +385,17 @@ class WorldNode:
             use = {}
             for i in np.flatnonzero(deciding):
                 c = fresh.get(int(i)) or self._latest_cmd.get(int(i))
-                if c is not None:
-                    use[int(i)] = c
+                if c is None:
+                    continue
+                if k - c.tick > self.cmd_timeout_ticks:
+                    # The robot's commands stopped (a frozen or cut-off process): stop it, as a ROS base
+                    # stops on its cmd_vel timeout, rather than drive its last command on blind.
+                    self.watchdog_stops[i] += 1
+                    if self.recorder is not None:
+                        self.recorder.event("watchdog_stop", int(i), k, f"robot {i} stopped at tick {k}: its last "
+                                            f"command is {k - c.tick} ticks old")  # fmt: skip
+                    continue
+                use[int(i)] = c
             return use, set(fresh)
 
     def _step(self, k: int, deciding: np.ndarray, cmds: dict[int, Any], fresh: set[int]) -> None:
@@ -380,6 +448,10 @@ class WorldNode:
         self.t_start = time.perf_counter()
         every = max(int(args.progress_every), 0)
         while not self._done() and not self.stop.is_set():
+            if args.mode == "lockstep":
+                self._wait_for_gone()
+            else:
+                self._expire_gone()
             k = self.engine.t
             with self._cond:
                 self.tick = k
@@ -423,7 +495,7 @@ class WorldNode:
         return {
             "scenario_source": str(a.scenario), "policy": a.policy, "comm": a.comm, "model": a.model,
             "mode": a.mode, "rate_hz": a.rate if a.mode == "realtime" else None, "fleet": a.fleet,
-            "trial": a.trial, "max_steps": int(self.engine.max_steps[0]),
+            "trial": a.trial, "max_steps": int(self.engine.max_steps[0]), "cmd_timeout_ticks": self.cmd_timeout_ticks,
         }  # fmt: skip
 
     def summary(self, interrupted: bool) -> dict[str, Any]:
@@ -431,6 +503,7 @@ class WorldNode:
             rec=self.engine.records()[0], scenario_name=str(self.scenario.name), meta=self.run_meta(),
             acc=self.acc, lost=self.lost, lost_step=self.lost_step, late_cmds=self.late_cmds,
             world_overruns=self.world_overruns, cmd_age_ms=self.cmd_age_ms, world_drops=self.drops.counts,
+            watchdog_stops=self.watchdog_stops, reconnects=self.reconnects,
             wall_s=getattr(self, "wall_s", None), interrupted=interrupted,
         )  # fmt: skip
 
@@ -601,6 +674,8 @@ def build_summary(
     lost: np.ndarray,
     lost_step: np.ndarray,
     late_cmds: int,
+    watchdog_stops: np.ndarray,
+    reconnects: np.ndarray,
     world_overruns: int,
     cmd_age_ms: list[float],
     world_drops: dict[str, int],
@@ -629,6 +704,8 @@ def build_summary(
         row["collision_step"] = int(rec.collision_step[i])
         row["lost_step"] = int(lost_step[i])
         row["path_length"] = float(tm.path_length[i])
+        row["watchdog_stops"] = int(watchdog_stops[i])
+        row["reconnects"] = int(reconnects[i])
     dropped_agents: dict[str, int] = {}
     for st in acc.stats.values():
         for kind, c in st.dropped.items():
@@ -661,7 +738,10 @@ def build_summary(
         "deadline_misses": int(acc.deadline_misses.sum()),
         "late_cmds": int(late_cmds),
         "world_overruns": int(world_overruns),
+        "watchdog_stops": int(np.sum(watchdog_stops)),
+        "cmd_timeout_ticks": meta.get("cmd_timeout_ticks") if meta["mode"] == "realtime" else None,
         "agents_lost": len(lost_ids),
+        "reconnects": int(np.sum(reconnects)),
         "lost_ids": sorted(lost_ids),
         "decision_ms": dec,
         "cmd_age_ms": latency_summary(cmd_age_ms),
@@ -771,6 +851,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=2000.0,
         help="lockstep: how long to wait for a tick's commands (default 2000)",
     )
+    p.add_argument(
+        "--lost-grace-s", type=float, default=2.0, metavar="S",
+        help="a robot whose liveliness token vanished is declared lost only if it is not back within S "
+        "seconds (a router restart, a reconnecting link, a restarted process; default 2)",
+    )  # fmt: skip
+    p.add_argument(
+        "--cmd-timeout-ticks", type=int, default=2, metavar="K",
+        help="realtime: a robot whose latest command is more than K ticks old is stopped (the cmd_vel "
+        "timeout of a ROS base; default 2); counted as watchdog_stops",
+    )  # fmt: skip
     p.add_argument("--out", required=True, help="output folder (summary.json, comm_cost.md, ...)")
     p.add_argument("--listen", action="append", default=[], metavar="EP", help="zenoh endpoint to listen on")
     p.add_argument(
