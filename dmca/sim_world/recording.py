@@ -176,17 +176,18 @@ class McapLog:
 
     ``mode``: ``"inline"`` writes in the caller; ``"deferred"`` queues messages (and :meth:`job` functions)
     and writes them, in submission order, when the owner calls :meth:`run_pending` at a moment it would
-    otherwise wait (the world: while its robots decide); ``"threaded"`` drains the same queue on a writer
-    thread. Callers keep their own order by submitting under their own locks. ``cpu_s`` is the recording's
-    own cost: the callers' time in :meth:`log` / :meth:`job`, plus the CPU time spent writing.
+    otherwise wait (the world: while its robots decide). Callers keep their own order by submitting under
+    their own locks. ``cpu_s`` is the recording's own cost: the callers' time in :meth:`log` / :meth:`job`,
+    plus the CPU time spent writing. (A writer thread was measured too: the same CPU, but it fought the
+    world's critical path for the GIL and lengthened its ticks by 17 %; BENCHMARKS.md.)
     """
 
     def __init__(
         self, path: str | Path | None, live: LiveSink | None = None, library: str = "dmca", mode: str = "inline",
         chunk_size: int = 1 << 20,
     ) -> None:
-        if mode not in ("inline", "deferred", "threaded"):
-            raise ValueError(f"mode must be inline, deferred or threaded, got {mode!r}")
+        if mode not in ("inline", "deferred"):
+            raise ValueError(f"mode must be inline or deferred, got {mode!r}")
         self.path = None if path is None else Path(path)
         self._file: Any = None
         self._w: Any = _NullWriter()
@@ -206,15 +207,9 @@ class McapLog:
         self.writer_cpu_s = 0.0
         self.messages = 0
         self.closed = False
-        self._q: queue.SimpleQueue[Any] | None = None
-        self._thread: threading.Thread | None = None
+        self._q: queue.SimpleQueue[Any] | None = queue.SimpleQueue() if mode == "deferred" else None
         self.error: BaseException | None = None
         self._pending_lock = threading.Lock()
-        if mode != "inline":
-            self._q = queue.SimpleQueue()
-        if mode == "threaded":
-            self._thread = threading.Thread(target=self._drain, name="mcap-writer", daemon=True)
-            self._thread.start()
 
     @property
     def cpu_s(self) -> float:
@@ -246,7 +241,7 @@ class McapLog:
         b = data.encode() if isinstance(data, str) else data
         cid = self.channel(topic, schema)
         with self._lock:
-            if self.closed and self._thread is None:
+            if self.closed:
                 return
             self._seq += 1
             self._w.add_message(cid, log_time=int(log_time_ns), data=b, sequence=self._seq & 0xFFFFFFFF,
@@ -256,7 +251,7 @@ class McapLog:
             self.live.log(topic, b, int(log_time_ns))
 
     def log(self, topic: str, schema: dict[str, Any], obj: dict[str, Any] | str | bytes, log_time_ns: int) -> None:
-        """One message: a dict (JSON-encoded here or on the writer thread) or encoded JSON."""
+        """One message: a dict (JSON-encoded now, or when the queue is written) or encoded JSON."""
         t0 = time.perf_counter()
         if self._q is None:
             data = obj if isinstance(obj, (str, bytes)) else _dumps(obj)
@@ -279,7 +274,7 @@ class McapLog:
 
     def run_pending(self) -> None:
         """Deferred mode: write everything queued so far, here and now."""
-        if self._q is None or self._thread is not None:
+        if self._q is None:
             return
         c0 = time.thread_time()
         with self._pending_lock:
@@ -288,8 +283,6 @@ class McapLog:
                     item = self._q.get_nowait()
                 except queue.Empty:
                     break
-                if item is None:
-                    continue
                 fn, args = item
                 try:
                     fn(*args)
@@ -298,29 +291,9 @@ class McapLog:
                         self.error = e
         self.writer_cpu_s += time.thread_time() - c0
 
-    def _drain(self) -> None:
-        assert self._q is not None
-        c0 = time.thread_time()
-        while True:
-            item = self._q.get()
-            if item is None:
-                break
-            fn, args = item
-            try:
-                fn(*args)
-            except Exception as e:  # keep going: a bad message must not lose the rest of the recording
-                if self.error is None:
-                    self.error = e
-            self.writer_cpu_s = time.thread_time() - c0
-
     def flush(self) -> None:
-        """Wait until every queued message is written (deferred: write them now)."""
-        if self._thread is None:
-            self.run_pending()
-        elif self._q is not None and self._thread.is_alive():
-            done = threading.Event()
-            self._q.put((done.set, ()))
-            done.wait()
+        """Write every queued message now (deferred mode)."""
+        self.run_pending()
 
     def metadata(self, name: str, obj: dict[str, Any]) -> None:
         """A metadata record ``name`` holding ``obj`` as JSON (under the key ``json``), after what is queued."""
@@ -330,10 +303,7 @@ class McapLog:
                 self._w.add_metadata(name, {"json": json.dumps(_plain(obj))})
 
     def close(self) -> None:
-        if self._thread is not None and self._q is not None and not self.closed:
-            self._q.put(None)
-            self._thread.join()  # waiting, not working: the writer's CPU is counted on its side
-        elif not self.closed:
+        if not self.closed:
             self.run_pending()
         t0 = time.perf_counter()
         with self._lock:
@@ -570,8 +540,7 @@ class WorldRecorder:
     The world's threads only copy what they hand over; encoding and writing happen when the world calls
     :meth:`run_pending` (``mode="deferred"``, the default: right after it sent a tick's senses, while its
     robots decide), in the order the world handed things over. Commands are buffered as they arrive and
-    written as one ``/world/cmds`` message per tick, just before that tick's record. (A writer thread,
-    ``mode="threaded"``, costs the same CPU but competes for the GIL with the world's own critical path.)"""
+    written as one ``/world/cmds`` message per tick, just before that tick's record."""
 
     def __init__(
         self,
