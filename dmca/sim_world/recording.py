@@ -401,8 +401,9 @@ _Q0 = '{"x":0.0,"y":0.0,"z":0.0,"w":1.0}'
 
 
 def _p3(x: float, y: float, z: float, yaw: float = 0.0) -> str:
-    q = f'{{"x":0.0,"y":0.0,"z":{math.sin(yaw / 2.0)!r},"w":{math.cos(yaw / 2.0)!r}}}' if yaw else _Q0
-    return f'{{"position":{{"x":{x!r},"y":{y!r},"z":{z}}},"orientation":{q}}}'
+    """A scene pose (0.1 mm, 1e-6: the scene is for the eye; exact values are on the pose and state topics)."""
+    q = f'{{"x":0.0,"y":0.0,"z":{math.sin(yaw / 2.0):.6f},"w":{math.cos(yaw / 2.0):.6f}}}' if yaw else _Q0
+    return f'{{"position":{{"x":{x:.4f},"y":{y:.4f},"z":{z}}},"orientation":{q}}}'
 
 
 _ZERO = '{"sec":0,"nsec":0}'
@@ -439,7 +440,8 @@ def scene_json(
     """A foxglove.SceneUpdate, encoded: robots as disks with heading arrows and goal markers, links as lines.
 
     Rows of ``pos`` etc. (Python lists of finite floats) are robots; ``links`` are pairs of rows; ``ids`` label
-    the rows (default: the row)."""
+    the rows (default: the row). Coordinates to 0.1 mm: the scene is for the eye (the pose and state topics
+    are exact)."""
     ts = _ts(ns)
     ents = []
     head = f'{{"timestamp":{ts},"frame_id":"world","id":"'
@@ -450,12 +452,12 @@ def scene_json(
         rid = i if ids is None else ids[i]
         (x, y), h, (gx, gy) = pos[i], heading[i], goal[i]
         a, b, c, d = _robot_static(rid, radius[i], status[i])
-        xy = f'{{"position":{{"x":{x!r},"y":{y!r},"z":'
-        q = f'{{"x":0.0,"y":0.0,"z":{sin(h / 2.0)!r},"w":{cos(h / 2.0)!r}}}'
+        xy = f'{{"position":{{"x":{x:.4f},"y":{y:.4f},"z":'
+        q = f'{{"x":0.0,"y":0.0,"z":{sin(h / 2.0):.6f},"w":{cos(h / 2.0):.6f}}}'
         ents.append(f'{head}robot/{rid}{mid}{a}{xy}0.05}},"orientation":{_Q0}}}{b}{xy}0.12}},"orientation":{q}}}{c}'
                     f'{_p3(gx, gy, 0.05)}{d}{xy}0.3}},"orientation":{_Q0}}}{text_tail}{rid}"}}]}}')  # fmt: skip
     pts = ",".join(
-        f'{{"x":{pos[i][0]!r},"y":{pos[i][1]!r},"z":0.15}},{{"x":{pos[j][0]!r},"y":{pos[j][1]!r},"z":0.15}}'
+        f'{{"x":{pos[i][0]:.4f},"y":{pos[i][1]:.4f},"z":0.15}},{{"x":{pos[j][0]:.4f},"y":{pos[j][1]:.4f},"z":0.15}}'
         for i, j in links
     )
     ents.append(
