@@ -2,8 +2,9 @@
 
 A recording is one MCAP file (``run.mcap``) of JSON messages, each channel with a JSON schema. Poses and the
 scene use Foxglove's well-known schema names (``foxglove.PoseInFrame``, ``foxglove.SceneUpdate``,
-``foxglove.Log``), so Foxglove (or Lichtblick) shows the robots in its 3D panel and the events in its Log panel
-without any plug-in; the schemas written here describe the fields we use. Our own messages (``dmca.*``)
+``foxglove.Log``), which Foxglove (or Lichtblick) shows in its 3D and Log panels without a plug-in (not tried
+in either app here: neither installs on this project's machines); the schemas written here describe the
+fields we use, and the tests validate every message against them. Our own messages (``dmca.*``)
 carry everything else. Topics (robot ``i``):
 
 =====================  ========================  ====================================================
