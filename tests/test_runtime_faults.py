@@ -59,7 +59,12 @@ def finish(fleet: Fleet, timeout: float = 180.0, killed: tuple[int, ...] = ()) -
     for i, p in fleet.agents.items():  # SIGTERM: a clean exit (session closed), not a SIGKILL after the grace
         if i not in killed:
             assert p.returncode == 0, (i, p.returncode, (fleet.logs / f"agent_{i}.log").read_text()[-2000:])
-    return json.loads((fleet.out / "summary.json").read_text())
+    s = json.loads((fleet.out / "summary.json").read_text())
+    # the run's recording holds everything summary.json says, whatever went wrong during it
+    from dmca.sim_world.replay import ReplayedRun
+
+    assert ReplayedRun(fleet.out / "run.mcap").summary() == s
+    return s
 
 
 def test_sigkill_one_agent_mid_run(tmp_path: Path):

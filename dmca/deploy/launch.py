@@ -313,6 +313,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help=f"start even when the robots need more memory than this machine has available (about "
         f"{AGENT_RSS_MB:g} MB each)",
     )  # fmt: skip
+    from dmca.sim_world.world_node import add_recording_arguments
+
+    add_recording_arguments(p)
+
+
+def recording_args(args: argparse.Namespace) -> list[str]:
+    """The world's recording and live-view options from ``dmca launch``'s."""
+    out: list[str] = []
+    if args.no_record:
+        out.append("--no-record")
+    if args.record:
+        out += ["--record", str(args.record)]
+    if args.view:
+        out += ["--view", "--view-host", args.view_host, "--view-port", str(args.view_port)]
+    return out
 
 
 class _Terminated(Exception):
@@ -387,6 +402,13 @@ def run(args: argparse.Namespace) -> int:
 
         resolve_card(model)  # a clear error now rather than N agent crashes
     out = Path(args.out)
+    if args.no_record and args.record:
+        raise UserError("--record and --no-record contradict each other")
+    if args.view:
+        import importlib.util
+
+        if importlib.util.find_spec("foxglove") is None:
+            raise UserError("--view needs the Foxglove SDK: pip install 'dmca[view]'")
 
     def _term(signum: int, frame: Any) -> None:
         raise _Terminated
@@ -431,6 +453,7 @@ def run(args: argparse.Namespace) -> int:
             wargs += ["--radius", f"{args.radius:g}"]
         if args.max_steps is not None:
             wargs += ["--max-steps", str(args.max_steps)]
+        wargs += recording_args(args)
         print(
             f"[launch] world on {fleet.world_endpoint}, {n} agents ({args.policy}/{args.comm}, safety {args.safety}"
             f"{', model ' + model if model else ''}); logs in {fleet.logs}",
@@ -491,6 +514,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"[launch] report: {out / 'comm_cost.md'}")
         if s.get("interrupted"):
             print("[launch] the run was interrupted: these are the numbers up to its last tick")
+        rec = Path(args.record) if args.record else out / "run.mcap"
+        if not args.no_record and rec.is_file():
+            print(f"[launch] recording: {rec} (dmca replay {rec}; opens in Foxglove)")
     elif rc == 0:
         rc = 1
     return rc
