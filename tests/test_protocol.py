@@ -435,6 +435,7 @@ coord = _num(-1e6, 1e6)
 vec2 = _list_of(coord, 2)
 ident = _int(0, MAX_ID)
 tick = _int(0, MAX_TICK)
+episode = _int(0, 2**53 - 1)
 count = _int(0, MAX_COUNT)
 vpref = _num(0, 10, lo_open=True)
 short_str = lambda x: type(x) is str and len(x) <= 256  # noqa: E731
@@ -471,6 +472,7 @@ SCHEMA = {
         "n_heading": _list_of(coord, max_len=10**9),
         "n_radius": _list_of(_num(0, 1e3, lo_open=True), max_len=10**9),
         "active": lambda x: type(x) is bool,
+        "episode": episode,
     },
     "mission": {
         "goal": vec2,
@@ -478,6 +480,7 @@ SCHEMA = {
         "radius": _num(0, 10, lo_open=True),
         "heading": _opt(coord),
         "scenario_id": _opt(lambda s: type(s) is str and len(s) <= 256),
+        "episode": _opt(episode),
     },
     "intent_query": {"tick": tick, "asker": ident},
     "intent_reply": {"id": ident, "tick": tick, "goal": vec2, "v_pref": vpref, "heading": coord},
@@ -498,6 +501,7 @@ SCHEMA = {
         "decision_ms": _num(0, 1e9),
         "safety_override": lambda x: type(x) is bool,
         "safety_fallback": lambda x: type(x) is bool,
+        "episode": episode,
     },
     "state": {
         "id": ident,
@@ -521,6 +525,7 @@ SCHEMA = {
         "comm": short_str,
         "model": short_str,
         "safety": short_str,
+        "episode": episode,
     },
 }
 CLASSES = {"sense": Sense, "mission": Mission, "intent_query": IntentQuery, "intent_reply": IntentReply,
@@ -567,6 +572,7 @@ s_coord = maybe_int(floats(-1e6, 1e6))
 s_vec2 = st.tuples(s_coord, s_coord).map(list)
 s_id = st.integers(0, MAX_ID)
 s_tick = st.integers(0, MAX_TICK)
+s_episode = st.integers(0, 2**53 - 1)
 s_count = st.integers(0, MAX_COUNT)
 s_vpref = maybe_int(floats(0, 10, exclude_min=True))
 s_radius = maybe_int(floats(0, 10, exclude_min=True))
@@ -593,6 +599,7 @@ VALID_FIELDS = {
         "radius": s_radius,
         "heading": st.none() | s_coord,
         "scenario_id": st.none() | st.text(max_size=256),
+        "episode": st.none() | s_episode,
     },
     "intent_query": {"tick": s_tick, "asker": s_id},
     "intent_reply": {"id": s_id, "tick": s_tick, "goal": s_vec2, "v_pref": s_vpref, "heading": s_coord},
@@ -607,7 +614,7 @@ VALID_FIELDS = {
         "sensing": st.sampled_from(["world", "peers"]), "sensed": st.lists(s_id, max_size=8),
         "dropped": st.dictionaries(st.text(min_size=1, max_size=64), s_count, max_size=6),
         "policy": st.text(max_size=256), "comm": st.text(max_size=20), "model": st.text(max_size=20),
-        "safety": st.text(max_size=20),
+        "safety": st.text(max_size=20), "episode": s_episode,
     },
 }  # fmt: skip
 
@@ -635,6 +642,7 @@ def valid_wire(draw, tag=None):
             n_heading=_rng_floats(rng, k),
             n_radius=_rng_floats(rng, k, 0.0, 1e3, exclude_min=True),
             active=draw(st.booleans()),
+            episode=draw(s_episode),
         )
     elif tag == "cmd":
         ident_ = draw(s_id)
@@ -656,6 +664,7 @@ def valid_wire(draw, tag=None):
             decision_ms=float(rng.uniform(0, 100)),
             safety_override=bool(rng.integers(0, 2)),
             safety_fallback=bool(rng.integers(0, 2)),
+            episode=draw(s_episode),
         )
     else:
         for name, strategy in VALID_FIELDS[tag].items():
@@ -822,6 +831,7 @@ WRONG_TYPE = {
     "int": [1.0, 0.5, True, False, None, "1", b"1", [1], {"a": 1}],
     "float": [True, False, None, "1.0", b"\x00", [1.0], {}],
     "float?": [True, "x", b"", [0.0], {}],
+    "int?": [1.0, 0.5, True, "1", b"1", [1], {}],
     "bool": [0, 1, None, "true", 1.0, []],
     "str?": [1, 1.0, True, b"abc", [], {}],
     "str": [None, 1, 1.0, True, b"abc", [], {}],
@@ -839,6 +849,7 @@ BAD_VALUE = {
     "id": [-1, MAX_ID + 1, 2**63, -(2**63), 2**64 - 1],
     "asker": [-1, MAX_ID + 1, 2**64 - 1],
     "tick": [-1, MAX_TICK + 1, 2**63, 2**64 - 1],
+    "episode": [-1, 2**53, 2**63, 2**64 - 1],
     "time": [-1.0, -1e-300, 1e13, NAN, INF, -INF, 1e300, -1],
     "heading": [NAN, INF, -INF, 1e300, -1e300, 1e7, 2**64 - 1],
     "radius": [0, 0.0, -0.0, -0.5, 10.000001, 11, 1e300, NAN, INF],

@@ -140,6 +140,34 @@ def test_a_restarted_robot_rejoins_within_the_grace(tmp_path: Path):
     assert s["success_rate"] == 1.0, s["outcomes"]  # it got its mission again and arrived
 
 
+def test_a_second_episode_against_standing_agents(tmp_path: Path):
+    """Agents that ran one episode follow the next world's episode from its tick 0 (not from where the last
+    run ended): the second run equals the in-process engine, and the first world's leftovers are dropped."""
+    from test_runtime_parity import compare, reference
+
+    n, steps = 4, 40
+    fleet = Fleet(tmp_path, fleet="fault-episode", echo_world=False)
+    world_args = ["--scenario", "circle", "--agents", str(n), "--mode", "lockstep", "--progress-every", "10",
+                  "--startup-timeout", "120", "--deadline-ms", "10000"]
+    try:
+        fleet.start_world([*world_args, "--out", str(tmp_path / "one"), "--max-steps", "80", "--episode", "7"])
+        for i in range(n):
+            fleet.start_agent(i, agent_args("dmca", "learned", default_model(), QUERY_TIMEOUT_MS))
+        assert fleet.wait_world(timeout=180) == 0, "\n".join(fleet.world_lines[-20:])
+        fleet.world_lines.clear()
+        fleet.start_world([*world_args, "--out", str(tmp_path / "two"), "--max-steps", str(steps)])
+        assert fleet.wait_world(timeout=180) == 0, "\n".join(fleet.world_lines[-20:])
+    finally:
+        fleet.stop_all(grace=5.0)
+    one = json.loads((tmp_path / "one" / "summary.json").read_text())
+    two = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert one["episode"] == 7 and two["episode"] not in (None, 7)
+    assert two["ticks"] == steps and two["deadline_misses"] == 0 and two["agents_lost"] == 0
+    ref = reference(build("circle", n=n), default_model(), "learned", per_agent=True, max_steps=steps)
+    diff, same_links = compare(ref, tmp_path / "two")
+    assert diff < 1e-9 and same_links
+
+
 def test_reply_after_the_timeout_is_a_failure(tmp_path: Path):
     n, slow = 6, 0
     fleet = start_fleet(tmp_path, "fault-late", n, "distance:6", max_steps=15,

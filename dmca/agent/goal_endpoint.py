@@ -82,6 +82,16 @@ class GoalEndpoint:
             self._mission = mission
         self._flush()
 
+    def new_episode(self, mission: Mission) -> None:
+        """A new run: forget the last run's headings, and refuse the queries parked for its ticks."""
+        with self._lock:
+            self._mission = mission
+            self._headings.clear()
+            self._latest = -1
+            parked, self._pending = self._pending, []
+        for item in parked:
+            self._refuse(item[3], b"new episode")
+
     @property
     def has_mission(self) -> bool:
         return self._mission is not None

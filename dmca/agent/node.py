@@ -255,6 +255,8 @@ class AgentNode:
         self._latest: Any = None
         self._latest_at = 0.0  # monotonic arrival time of self._latest
         self._started_at = time.monotonic()
+        self.episode = 0  # the run followed: set by the missions of the latest world
+        self.episodes = 0
         self._mission: Any = None
         self._peers: set[int] = set()
         self._last_tick = -1
@@ -282,7 +284,19 @@ class AgentNode:
         with self._cond:
             first = self._mission is None
             self._mission = m
-        self.endpoint.set_mission(m)
+            new = m.episode is not None and m.episode != self.episode
+            if new:
+                # a world starts a run: ticks begin again at 0, whatever the last run's were
+                self.episode = int(m.episode)
+                self._latest = None
+                self._last_tick = -1
+                self._started_at = time.monotonic()
+                self.episodes += 1
+        if new:
+            self.endpoint.new_episode(m)
+            log.info("agent %d: episode %d", self.id, self.episode)
+        else:
+            self.endpoint.set_mission(m)
         if first:
             log.info(
                 "agent %d: mission goal (%.2f, %.2f) v_pref %.2f", self.id, m.goal[0], m.goal[1], m.v_pref
@@ -296,6 +310,9 @@ class AgentNode:
             return
         if s.id != self.id:
             self.drops.drop("sense", f"sense for robot {s.id} on robot {self.id}'s key")
+            return
+        if s.episode != self.episode:
+            self.drops.drop("sense", f"sense of episode {s.episode} (robot {self.id} follows {self.episode})")
             return
         with self._cond:
             last_tick, last_at = (self._latest.tick, self._latest_at) if self._latest else (0, self._started_at)
@@ -372,6 +389,7 @@ class AgentNode:
             comm=self.comm,
             model=self.model_name,
             safety=self.cfg.safety,
+            episode=self.episode,
         )
 
     def _on_stats(self, query: Any) -> None:
@@ -461,6 +479,7 @@ class AgentNode:
             decision_ms=(t3 - t0) * 1e3,
             safety_override=overridden,
             safety_fallback=fallback,
+            episode=s.episode,
         )
 
     # -- main loop ---------------------------------------------------------------------------------------
@@ -591,7 +610,10 @@ class AgentNode:
                     break
                 with self._cond:
                     s = self._latest  # a newer tick may have come while waiting: decide on the newest
-            self._last_tick = s.tick
+            with self._cond:
+                if s is None or s.episode != self.episode:
+                    continue  # a new episode began meanwhile: its own senses come next
+                self._last_tick = s.tick
             if not s.active or self._mission is None:
                 continue
             cmd = self.decide(s)

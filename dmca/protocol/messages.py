@@ -58,7 +58,7 @@ __all__ = [
     "MSGPACK_ENCODING",
 ]
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 MSGPACK_ENCODING = "application/msgpack"  # for zenoh.Encoding(...)
 
 # --- limits ----------------------------------------------------------------------------------------------
@@ -67,6 +67,8 @@ MAX_NEIGHBOURS = 1024
 MAX_LINKS = 1024
 MAX_STR = 256  # scenario_id
 MAX_TICK = 2**53  # exact as a float
+MAX_EPISODE = 2**53 - 1
+"""Episode ids: a run's id, drawn by its world, carried by every sense, mission, cmd and stats of the run."""
 MAX_COUNT = 2**62  # message and byte counters
 MAX_ACTION = 255  # action index; -1 = continuous planner
 MAX_ABS = 1e6  # |coordinate|, |velocity|, |heading| (m, m/s, rad): keeps squares finite downstream
@@ -137,6 +139,10 @@ def _float(kind: str, name: str, x: object, lo: float, hi: float, *, lo_open: bo
         lb = "(" if lo_open else "["
         raise _err(kind, name, f"{v} out of range {lb}{lo}, {hi}]")
     return v
+
+
+def _opt_int(kind: str, name: str, x: object, lo: int, hi: int) -> int | None:
+    return None if x is None else _int(kind, name, x, lo, hi)
 
 
 def _opt_float(kind: str, name: str, x: object, lo: float, hi: float) -> float | None:
@@ -276,8 +282,8 @@ def _id_list(kind: str, name: str, x: object, max_len: int) -> list[int]:
 
 
 # --- wire type checks (decode path; values straight out of msgpack) ---------------------------------------
-# "int": int (not bool); "float": int or float; "bool"; "str": str; "str?": str or nil; "float?": number or
-# nil; "floats" / "ints" / "strs": flat list of those; "counts": map of str -> int.
+# "int": int (not bool); "int?": int or nil; "float": int or float; "bool"; "str": str; "str?": str or nil;
+# "float?": number or nil; "floats" / "ints" / "strs": flat list of those; "counts": map of str -> int.
 
 
 def _wire_ok(wt: str, x: object) -> str | None:
@@ -289,6 +295,8 @@ def _wire_ok(wt: str, x: object) -> str | None:
         return None if t is float or t is int else f"expected a number, got {t.__name__}"
     if wt == "float?":
         return None if x is None or t is float or t is int else f"expected a number or nil, got {t.__name__}"
+    if wt == "int?":
+        return None if x is None or t is int else f"expected an int or nil, got {t.__name__}"
     if wt == "bool":
         return None if t is bool else f"expected a bool, got {t.__name__}"
     if wt == "str":
@@ -355,7 +363,7 @@ class Sense(Message):
     Neighbour arrays (K = 0 .. MAX_NEIGHBOURS): ``n_id`` int64 (K,), ``n_kind`` tuple of 'agent' | 'obstacle',
     ``n_pos`` / ``n_vel`` float64 (K, 2), ``n_heading`` / ``n_radius`` float64 (K,). Arrays are read-only.
     ``active`` is False once the agent has reached its goal or collided (it then stands still; the world
-    ignores its cmd but it still answers intent queries).
+    ignores its cmd but it still answers intent queries). ``episode``: the run's id (see :class:`Mission`).
     """
 
     id: int
@@ -372,17 +380,19 @@ class Sense(Message):
     n_heading: Any = ()
     n_radius: Any = ()
     active: bool = True
+    episode: int = 0
 
     TAG: ClassVar[str] = "sense"
     WIRE: ClassVar[dict[str, str]] = {
         "id": "int", "tick": "int", "time": "float", "pos": "floats", "vel": "floats", "heading": "float",
         "radius": "float", "n_id": "ints", "n_kind": "strs", "n_pos": "floats", "n_vel": "floats",
-        "n_heading": "floats", "n_radius": "floats", "active": "bool",
+        "n_heading": "floats", "n_radius": "floats", "active": "bool", "episode": "int",
     }  # fmt: skip
 
     def __post_init__(self) -> None:
         k = "sense"
         self._set("id", _int(k, "id", self.id, 0, MAX_ID))
+        self._set("episode", _int(k, "episode", self.episode, 0, MAX_EPISODE))
         self._set("tick", _int(k, "tick", self.tick, 0, MAX_TICK))
         self._set("time", _float(k, "time", self.time, 0.0, MAX_TIME))
         self._set("pos", _vec2(k, "pos", self.pos))
@@ -436,17 +446,24 @@ class Sense(Message):
 
 @dataclass(frozen=True)
 class Mission(Message):
-    """Operator or world -> agent: where to go. ``heading`` (at start) and ``scenario_id`` may be None."""
+    """Operator or world -> agent: where to go. ``heading`` (at start) and ``scenario_id`` may be None.
+
+    ``episode``: a world starts a run with missions carrying the run's id; the agent then follows that
+    episode (ticks from 0 again) and ignores senses of any other. None (an operator's new goal) keeps the
+    agent's current episode.
+    """
 
     goal: tuple[float, float]
     v_pref: float
     radius: float
     heading: float | None = None
     scenario_id: str | None = None
+    episode: int | None = None
 
     TAG: ClassVar[str] = "mission"
     WIRE: ClassVar[dict[str, str]] = {
         "goal": "floats", "v_pref": "float", "radius": "float", "heading": "float?", "scenario_id": "str?",
+        "episode": "int?",
     }  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -456,6 +473,7 @@ class Mission(Message):
         self._set("radius", _float(k, "radius", self.radius, 0.0, MAX_RADIUS, lo_open=True))
         self._set("heading", _opt_float(k, "heading", self.heading, -MAX_ABS, MAX_ABS))
         self._set("scenario_id", _opt_str(k, "scenario_id", self.scenario_id, MAX_STR))
+        self._set("episode", _opt_int(k, "episode", self.episode, 0, MAX_EPISODE))
 
 
 @dataclass(frozen=True)
@@ -543,13 +561,14 @@ class Cmd(Message):
     decision_ms: float = 0.0
     safety_override: bool = False
     safety_fallback: bool = False
+    episode: int = 0
 
     TAG: ClassVar[str] = "cmd"
     WIRE: ClassVar[dict[str, str]] = {
         "id": "int", "tick": "int", "action": "int", "speed": "float", "dpsi": "float", "links": "ints",
         "queries_sent": "int", "replies_received": "int", "queries_failed": "int", "bytes_sent": "int",
         "bytes_received": "int", "compute_ms": "float", "decision_ms": "float", "safety_override": "bool",
-        "safety_fallback": "bool",
+        "safety_fallback": "bool", "episode": "int",
     }  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -571,6 +590,7 @@ class Cmd(Message):
         self._set("decision_ms", _float(k, "decision_ms", self.decision_ms, 0.0, MAX_MS))
         self._set("safety_override", _bool(k, "safety_override", self.safety_override))
         self._set("safety_fallback", _bool(k, "safety_fallback", self.safety_fallback))
+        self._set("episode", _int(k, "episode", self.episode, 0, MAX_EPISODE))
 
 
 def _str(kind: str, name: str, x: object, max_len: int) -> str:
@@ -658,12 +678,13 @@ class Stats(Message):
     comm: str = ""
     model: str = ""
     safety: str = ""
+    episode: int = 0
 
     TAG: ClassVar[str] = "stats"
     WIRE: ClassVar[dict[str, str]] = {
         "id": "int", "has_mission": "bool", "peers": "ints", **{c: "int" for c in _STATS_COUNTERS},
         "sensing": "str", "sensed": "ints", "dropped": "counts", "policy": "str", "comm": "str",
-        "model": "str", "safety": "str",
+        "model": "str", "safety": "str", "episode": "int",
     }  # fmt: skip
 
     def __post_init__(self) -> None:
@@ -693,6 +714,7 @@ class Stats(Message):
         self._set("dropped", out)
         for name in ("policy", "comm", "model", "safety"):
             self._set(name, _str(k, name, getattr(self, name), MAX_STR))
+        self._set("episode", _int(k, "episode", self.episode, 0, MAX_EPISODE))
 
     __hash__ = None  # type: ignore[assignment]
 

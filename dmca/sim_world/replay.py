@@ -127,7 +127,7 @@ class ReplayedRun:
         f = self.final
         meta = {k: self.run.get(k) for k in
                 ("scenario_source", "policy", "comm", "model", "mode", "rate_hz", "fleet", "trial", "max_steps",
-                 "cmd_timeout_ticks")}
+                 "cmd_timeout_ticks", "episode")}
         s = build_summary(
             rec=self.record, scenario_name=str(self.run.get("scenario_name", self.scenario.name)), meta=meta,
             acc=self.acc, lost=self.lost, lost_step=self.lost_step, late_cmds=self.late_cmds,

@@ -29,6 +29,7 @@ import argparse
 import json
 import logging
 import math
+import secrets
 import signal
 import sys
 import threading
@@ -85,6 +86,8 @@ class WorldNode:
             raise UserError(f"--deadline-ms must be > 0 ms, got {args.deadline_ms:g}")
         if not (math.isfinite(getattr(args, "lost_grace_s", 2.0)) and getattr(args, "lost_grace_s", 2.0) >= 0):
             raise UserError(f"--lost-grace-s must be >= 0 s, got {args.lost_grace_s:g}")
+        if getattr(args, "episode", None) is not None and not 0 <= args.episode < 2**53:
+            raise UserError(f"--episode must be in [0, 2^53), got {args.episode}")
         if getattr(args, "cmd_timeout_ticks", 2) < 1:
             raise UserError(f"--cmd-timeout-ticks must be >= 1, got {args.cmd_timeout_ticks}")
         self.scenario = load_scenario_arg(args.scenario, args.agents, args.radius, args.trial)
@@ -120,6 +123,10 @@ class WorldNode:
         self.world_overruns = 0
         self.watchdog_stops = np.zeros(self.n, dtype=np.int64)
         self.cmd_timeout_ticks = int(getattr(args, "cmd_timeout_ticks", 2))
+        given = getattr(args, "episode", None)
+        # A fresh id per run: agents that still follow an earlier run (or a replayed message of one) are told
+        # apart from this one, whatever their ticks say.
+        self.episode = int(given) if given is not None else secrets.randbits(48)
         self._sense_sent_at: dict[int, float] = {}  # tick -> monotonic time its senses went out
         self.cmd_age_ms: list[float] = []  # sense sent -> command received, commands of the current tick
         self._stats_lock = threading.Lock()
@@ -140,6 +147,9 @@ class WorldNode:
             return
         if kid != cmd.id or not 0 <= cmd.id < self.n:
             self.drops.drop("cmd", f"cmd of robot {cmd.id} on the key of robot {kid} (fleet of {self.n})")
+            return
+        if cmd.episode != self.episode:
+            self.drops.drop("cmd", f"cmd of episode {cmd.episode} (this run is episode {self.episode})")
             return
         with self._cond:
             if self._frozen:
@@ -278,6 +288,7 @@ class WorldNode:
             radius=float(s.radii[i]),
             heading=float(s.headings[i]),
             scenario_id=str(s.name)[:200],
+            episode=self.episode,
         )
 
     def wait_ready(self) -> None:
@@ -299,7 +310,7 @@ class WorldNode:
                 stats = self.query_stats(sorted(everyone), timeout_s=0.5)
                 for i in everyone:
                     st = stats.get(i)
-                    if st is None or not st.has_mission:
+                    if st is None or not st.has_mission or st.episode != self.episode:
                         self.pubs_mission[i].put(encode(self._mission(i)))
                     elif everyone - {i} <= set(st.peers):
                         ready.add(i)
@@ -351,6 +362,7 @@ class WorldNode:
                 n_heading=n_heading,
                 n_radius=obs.nb_radius[i][m],
                 active=bool(active[i]),
+                episode=self.episode,
             )
             self.pubs_sense[i].put(encode(msg))
 
@@ -496,6 +508,7 @@ class WorldNode:
             "scenario_source": str(a.scenario), "policy": a.policy, "comm": a.comm, "model": a.model,
             "mode": a.mode, "rate_hz": a.rate if a.mode == "realtime" else None, "fleet": a.fleet,
             "trial": a.trial, "max_steps": int(self.engine.max_steps[0]), "cmd_timeout_ticks": self.cmd_timeout_ticks,
+            "episode": self.episode,
         }  # fmt: skip
 
     def summary(self, interrupted: bool) -> dict[str, Any]:
@@ -740,6 +753,7 @@ def build_summary(
         "world_overruns": int(world_overruns),
         "watchdog_stops": int(np.sum(watchdog_stops)),
         "cmd_timeout_ticks": meta.get("cmd_timeout_ticks") if meta["mode"] == "realtime" else None,
+        "episode": meta.get("episode"),
         "agents_lost": len(lost_ids),
         "reconnects": int(np.sum(reconnects)),
         "lost_ids": sorted(lost_ids),
@@ -851,6 +865,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         default=2000.0,
         help="lockstep: how long to wait for a tick's commands (default 2000)",
     )
+    p.add_argument(
+        "--episode", type=int, default=None, metavar="ID",
+        help="this run's episode id (default: a random one); agents follow the episode of the latest world",
+    )  # fmt: skip
     p.add_argument(
         "--lost-grace-s", type=float, default=2.0, metavar="S",
         help="a robot whose liveliness token vanished is declared lost only if it is not back within S "
