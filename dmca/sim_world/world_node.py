@@ -590,7 +590,9 @@ class WorldNode:
         rec = self.recorder
         final = {
             "interrupted": interrupted, "wall_s": getattr(self, "wall_s", None), "ticks": summary["ticks"],
-            "engine_t": int(self.engine.t), "world_drops": self.drops.counts, "world_overruns": self.world_overruns,
+            # the summary's own snapshot: bad messages keep arriving (and being counted) while this is written
+            "engine_t": int(self.engine.t), "world_drops": dict(summary["dropped"]["world"]),
+            "world_overruns": self.world_overruns,
             "lost_step": [int(x) for x in self.lost_step],
         }  # fmt: skip
         try:
