@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -40,10 +41,22 @@ def corrupt_model(tmp: Path) -> Path:
         ("export-without-torch", "dmca export needs torch, which comes with the train extra"),
         ("onnx-that-does-not-parse", "is not a graph onnxruntime can load"),
         ("profile-with-a-syntax-error", "bad zenoh config file"),
+        ("agent-port-in-use", "the port is in use by another process"),
+        ("world-port-in-use", "the port is in use by another process"),
     ],
 )
 def test_refused_in_one_line(tmp_path: Path, case: str, message: str) -> None:
-    if case == "train-without-torch":
+    taken = socket.socket()
+    taken.bind(("127.0.0.1", 0))
+    taken.listen()
+    ep = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+    if case == "agent-port-in-use":
+        argv = [sys.executable, "-m", "dmca.deploy.cli", "agent", "--id", "0", "--fleet", "refused-port",
+                "--listen", ep]
+    elif case == "world-port-in-use":
+        argv = [sys.executable, "-m", "dmca.deploy.cli", "world", "--scenario", "circle", "--agents", "2", "--out",
+                str(tmp_path / "w"), "--fleet", "refused-port", "--listen", ep]
+    elif case == "train-without-torch":
         argv = [sys.executable, "-c", NO_TORCH, "train"]
     elif case == "export-without-torch":
         argv = [sys.executable, "-c", NO_TORCH, "export", "--untrained", "--out", str(tmp_path), "--name", "x"]
@@ -53,7 +66,8 @@ def test_refused_in_one_line(tmp_path: Path, case: str, message: str) -> None:
     else:
         argv = [sys.executable, "-m", "dmca.deploy.cli", "eval", "--scenario", "circle", "--agents", "2",
                 "--trials", "1", "--policies", str(corrupt_model(tmp_path)), "--out", str(tmp_path / "out")]
-    r = subprocess.run(argv, capture_output=True, text=True, timeout=150)
+    with taken:
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=150)
     assert r.returncode == 2, r.stdout + r.stderr
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0], r.stderr

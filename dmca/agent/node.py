@@ -49,6 +49,7 @@ from dmca.agent.observation import Observation
 from dmca.agent.policy import Policy, PolicyOutput
 from dmca.agent.safety import SAFETY_MODES, SafetyLayer, SafetySpec, make_safety
 from dmca.errors import UserError
+from dmca.protocol.zenoh_config import listen_in_use
 
 log = logging.getLogger("dmca.agent")
 
@@ -496,9 +497,13 @@ class AgentNode:
         try:
             session = zenoh.open(self.conf)
         except Exception as e:  # zenoh.ZError: no router answered, TLS refused, address in use, ...
-            _say_error(f"cannot open the zenoh session: {_first_line(e)}")
             if self.recorder is not None:
                 self.recorder.close()
+            taken = listen_in_use(e)
+            if taken is not None:  # bad configuration: systemd must not retry it
+                _say_error(f"error: --listen {taken}: the port is in use by another process; choose a free one")
+                return 2
+            _say_error(f"cannot open the zenoh session: {_first_line(e)}")
             return 1
         entities: list[Any] = []
         self.board = None

@@ -321,3 +321,13 @@ def node_config(
     if certs_dir is not None:
         raise ValueError(f"--certs is for --profile secure (got --profile {profile})")
     return config_from_profile(profile, listen=listen_eps, connect=connect_eps, lease_ms=lease_ms)
+
+
+_IN_USE = re.compile(r"bound to (\S+?):? \[.*Address already in use")
+
+
+def listen_in_use(error: BaseException) -> str | None:
+    """The endpoint of a ``zenoh.open`` failure because a ``listen`` port is taken by another process, if that
+    is what it is (a configuration error: exit 2, not a transient one to retry)."""
+    m = _IN_USE.search(" ".join(str(error).split()))
+    return m.group(1) if m else None

@@ -621,6 +621,13 @@ class WorldNode:
         try:
             self.session = zenoh.open(self.conf)
         except Exception as e:  # zenoh.ZError: no router answered, TLS refused, address in use, ...
+            from dmca.protocol.zenoh_config import listen_in_use
+
+            taken = listen_in_use(e)
+            if taken is not None:
+                _say(f"dmca world: error: --listen {taken}: the port is in use by another process; choose a free "
+                     "one", file=sys.stderr)
+                return 2
             first = (str(e).splitlines() or [type(e).__name__])[0][:300]
             _say(f"dmca world: cannot open the zenoh session: {first}", file=sys.stderr)
             return 1
