@@ -58,6 +58,8 @@ SAFETY_MODES = ("none", "orca")
 KEPT, ORCA, NONE_SAFE = -1, -2, -3
 """How a command was chosen: the proposal kept; ORCA's command (it passed the check); ORCA's command though
 nothing passed; 0..10 is the index of the action chosen instead."""
+_TO_ORCA = -4
+"""Kernel code: ORCA's command is to be computed and checked (never returned by :meth:`SafetyLayer.choose`)."""
 HANDOVER = ("static", "always", "never")
 """When an unsafe proposal goes to ORCA's command (if that passes the check) before the nearest safe action:
 when something that does not move is in its way, always, or never."""
@@ -125,6 +127,7 @@ def _is_safe(
     i: int, speed: float, dpsi: float, pos: np.ndarray, heading: np.ndarray, radius: np.ndarray,
     goal: np.ndarray, nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray,
     nb_is_agent: np.ndarray, horizon: float, agent_horizon: float, margin: float, dt: float, tol: float,
+    static_only: bool = False,
 ) -> bool:  # fmt: skip
     psi = heading[i] + dpsi
     c = math.cos(psi)
@@ -160,6 +163,8 @@ def _is_safe(
         ux = nb_vel[i, k, 0]
         uy = nb_vel[i, k, 1]
         moving = nb_is_agent[i, k] and ux * ux + uy * uy >= _STOPPED_SPEED * _STOPPED_SPEED
+        if static_only and moving:
+            continue
         h = agent_horizon if moving else horizon
         t1 = t_move if t_move < h else h
         wx = ux - vx
@@ -189,38 +194,76 @@ def _check_kernel(
 
 
 @njit(cache=True)
+def _nearest_row(
+    i: int, pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, v_pref: np.ndarray, goal: np.ndarray,
+    nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray,
+    speed: float, dpsi: float, frac: np.ndarray, turn: np.ndarray, horizon: float, agent_horizon: float,
+    margin: float, speed_weight: float, dt: float, tol: float, key: np.ndarray, order: np.ndarray,
+) -> int:  # fmt: skip
+    """The safe action of the 11 nearest to (speed, dpsi) for robot ``i``, or NONE_SAFE."""
+    n_act = frac.shape[0]
+    vp = v_pref[i] if v_pref[i] > 1e-9 else 1e-9
+    for a in range(n_act):
+        dh = abs(turn[a] - dpsi)
+        ds = abs(frac[a] * vp - speed)
+        # The tie-breaks (the smaller speed change, then the smaller turn, then the right-hand turn: lower
+        # index) are folded into the key at scales far below one grid step.
+        key[a] = dh / _HEADING_STEP + speed_weight * ds / (_SPEED_STEP * vp) + 1e-6 * ds + 1e-9 * dh + 1e-12 * a
+        order[a] = a
+    for a in range(1, n_act):  # insertion sort of 11 keys
+        j = a
+        while j > 0 and key[order[j - 1]] > key[order[j]]:
+            t = order[j - 1]
+            order[j - 1] = order[j]
+            order[j] = t
+            j -= 1
+    for r in range(n_act):
+        a = order[r]
+        if _is_safe(i, frac[a] * vp, turn[a], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius, nb_mask,
+                    nb_is_agent, horizon, agent_horizon, margin, dt, tol):
+            return a
+    return NONE_SAFE
+
+
+@njit(cache=True)
 def _nearest_kernel(
     pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, v_pref: np.ndarray, goal: np.ndarray,
     nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray,
     speed: np.ndarray, dpsi: np.ndarray, frac: np.ndarray, turn: np.ndarray, horizon: float,
     agent_horizon: float, margin: float, speed_weight: float, dt: float, tol: float, choice: np.ndarray,
 ) -> None:  # fmt: skip
-    n_act = frac.shape[0]
-    key = np.empty(n_act)
-    order = np.empty(n_act, dtype=np.int64)
+    key = np.empty(frac.shape[0])
+    order = np.empty(frac.shape[0], dtype=np.int64)
     for i in range(pos.shape[0]):
-        vp = v_pref[i] if v_pref[i] > 1e-9 else 1e-9
-        for a in range(n_act):
-            dh = abs(turn[a] - dpsi[i])
-            ds = abs(frac[a] * vp - speed[i])
-            # The tie-breaks (the smaller speed change, then the smaller turn, then the right-hand turn: lower
-            # index) are folded into the key at scales far below one grid step.
-            key[a] = dh / _HEADING_STEP + speed_weight * ds / (_SPEED_STEP * vp) + 1e-6 * ds + 1e-9 * dh + 1e-12 * a
-            order[a] = a
-        for a in range(1, n_act):  # insertion sort of 11 keys
-            j = a
-            while j > 0 and key[order[j - 1]] > key[order[j]]:
-                t = order[j - 1]
-                order[j - 1] = order[j]
-                order[j] = t
-                j -= 1
-        choice[i] = NONE_SAFE
-        for r in range(n_act):
-            a = order[r]
-            if _is_safe(i, frac[a] * vp, turn[a], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius,
-                        nb_mask, nb_is_agent, horizon, agent_horizon, margin, dt, tol):
-                choice[i] = a
-                break
+        choice[i] = _nearest_row(i, pos, heading, radius, v_pref, goal, nb_pos, nb_vel, nb_radius, nb_mask,
+                                 nb_is_agent, speed[i], dpsi[i], frac, turn, horizon, agent_horizon, margin,
+                                 speed_weight, dt, tol, key, order)
+
+
+@njit(cache=True)
+def _choose_kernel(
+    pos: np.ndarray, heading: np.ndarray, radius: np.ndarray, v_pref: np.ndarray, goal: np.ndarray,
+    nb_pos: np.ndarray, nb_vel: np.ndarray, nb_radius: np.ndarray, nb_mask: np.ndarray, nb_is_agent: np.ndarray,
+    speed: np.ndarray, dpsi: np.ndarray, frac: np.ndarray, turn: np.ndarray, horizon: float,
+    agent_horizon: float, margin: float, speed_weight: float, dt: float, tol: float, handover: int,
+    choice: np.ndarray,
+) -> None:  # fmt: skip
+    """Steps 1-3 of the module docstring in one pass: KEPT, _TO_ORCA (ORCA's command is to be checked next),
+    the nearest safe action, or NONE_SAFE. ``handover``: 0 static, 1 always, 2 never (HANDOVER's order)."""
+    key = np.empty(frac.shape[0])
+    order = np.empty(frac.shape[0], dtype=np.int64)
+    for i in range(pos.shape[0]):
+        if _is_safe(i, speed[i], dpsi[i], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius, nb_mask,
+                    nb_is_agent, horizon, agent_horizon, margin, dt, tol):
+            choice[i] = KEPT
+        elif handover == 1 or (handover == 0 and not _is_safe(
+                i, speed[i], dpsi[i], pos, heading, radius, goal, nb_pos, nb_vel, nb_radius, nb_mask, nb_is_agent,
+                horizon, agent_horizon, margin, dt, tol, True)):
+            choice[i] = _TO_ORCA
+        else:
+            choice[i] = _nearest_row(i, pos, heading, radius, v_pref, goal, nb_pos, nb_vel, nb_radius, nb_mask,
+                                     nb_is_agent, speed[i], dpsi[i], frac, turn, horizon, agent_horizon, margin,
+                                     speed_weight, dt, tol, key, order)
 
 
 def _f64(x: np.ndarray) -> np.ndarray:
@@ -284,48 +327,46 @@ class SafetyLayer:
         n = obs.n
         speed = _per_robot(speed, n)
         dpsi = _per_robot(dpsi, n)
-        how = np.full(n, KEPT, dtype=np.int64)
-        bad = np.flatnonzero(~self.is_safe(obs, speed, dpsi))
-        if bad.size == 0:
+        how = np.empty(n, dtype=np.int64)
+        if n == 0:
+            return speed, dpsi, how
+        _choose_kernel(
+            *_world(obs), speed, dpsi, _ACTION_FRAC, _ACTION_DPSI, self.spec.horizon, self.spec.agent_horizon,
+            self.spec.margin, self.spec.speed_weight, self.dt, GOAL_TOLERANCE, HANDOVER.index(self.spec.handover),
+            how,
+        )  # fmt: skip
+        if (how == KEPT).all():
             return speed, dpsi, how
         speed, dpsi = speed.copy(), dpsi.copy()
-        sub = obs if bad.size == n else obs.take(bad)
-        pick = np.full(bad.size, NONE_SAFE, dtype=np.int64)
-        # ORCA's command per row of ``sub``, computed only for the rows that need it (row by row it is the
-        # same whatever the batch: no perturbation, no coupling between rows)
-        o_speed = np.zeros(bad.size)
-        o_dpsi = np.zeros(bad.size)
+        o_speed = np.zeros(n)
+        o_dpsi = np.zeros(n)
+        have_orca = np.zeros(n, dtype=bool)
 
         def orca_rows(rows: np.ndarray) -> Observation:
-            part = sub if rows.size == bad.size else sub.take(rows)
+            # row by row ORCA is the same whatever the batch (no perturbation, no coupling between rows)
+            part = obs if rows.size == n else obs.take(rows)
             o_speed[rows], o_dpsi[rows] = self.orca_command(part)
+            have_orca[rows] = True
             return part
 
-        hand = self.spec.handover
-        if hand != "never":
-            to_orca = np.ones(bad.size, dtype=bool)
-            if hand == "static":  # only where something that does not move is in the way
-                nb_speed = np.hypot(sub.nb_vel[..., 0], sub.nb_vel[..., 1])
-                still = sub.nb_mask & (~sub.nb_is_agent | (nb_speed < _STOPPED_SPEED))
-                to_orca = ~self.is_safe(replace(sub, nb_mask=still), speed[bad], dpsi[bad])
-            rows = np.flatnonzero(to_orca)
-            if rows.size:
-                part = orca_rows(rows)
-                pick[rows[self.is_safe(part, o_speed[rows], o_dpsi[rows])]] = ORCA
-        rest = np.flatnonzero(pick == NONE_SAFE)
-        if rest.size:
-            near = sub if rest.size == bad.size else sub.take(rest)
-            pick[rest] = self.nearest_safe_action(near, speed[bad][rest], dpsi[bad][rest])
-        act = pick >= 0
-        speed[bad[act]] = ACTIONS[pick[act], 0] * sub.v_pref[act]
-        dpsi[bad[act]] = ACTIONS[pick[act], 1]
-        none_safe = np.flatnonzero(pick == NONE_SAFE)
-        if none_safe.size and (hand == "never" or not to_orca[none_safe].all()):
-            orca_rows(none_safe[~to_orca[none_safe]] if hand != "never" else none_safe)
-        orca = ~act
-        speed[bad[orca]] = o_speed[orca]
-        dpsi[bad[orca]] = o_dpsi[orca]
-        how[bad] = pick
+        rows = np.flatnonzero(how == _TO_ORCA)
+        if rows.size:
+            part = orca_rows(rows)
+            ok = self.is_safe(part, o_speed[rows], o_dpsi[rows])
+            how[rows[ok]] = ORCA
+            rest = rows[~ok]
+            if rest.size:
+                near = part if rest.size == rows.size else obs.take(rest)
+                how[rest] = self.nearest_safe_action(near, speed[rest], dpsi[rest])
+        act = how >= 0
+        speed[act] = ACTIONS[how[act], 0] * obs.v_pref[act]
+        dpsi[act] = ACTIONS[how[act], 1]
+        none_safe = np.flatnonzero((how == NONE_SAFE) & ~have_orca)
+        if none_safe.size:
+            orca_rows(none_safe)
+        orca = (how == ORCA) | (how == NONE_SAFE)
+        speed[orca] = o_speed[orca]
+        dpsi[orca] = o_dpsi[orca]
         return speed, dpsi, how
 
     def apply(self, obs: Observation, out: PolicyOutput) -> PolicyOutput:
