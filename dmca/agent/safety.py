@@ -8,7 +8,8 @@ and holds when peers do not answer. Per robot:
 1. **Keep** the proposed command when it is collision-free over the horizon: the robot holds the velocity
    the command gives (its new heading, its speed) until the horizon ends or it would reach its goal (where
    the world stops it), every sensed neighbour keeps its sensed velocity, and no centre distance may fall
-   below ``r_i + r_j + margin``. A neighbour already closer than that may not come any closer.
+   below ``r_i + r_j + margin``. A neighbour already closer than that may not come any closer. Robots decide
+   at the same time, so this step must also be clear of every moving neighbour braking where it stands.
 2. Else, when what makes it unsafe is standing still (a static obstacle, a robot parked or stopped), **hand
    over to ORCA** (our ORCA, without its random perturbation, so the layer stays deterministic; its velocity
    converted by the unicycle rule) if ORCA's command passes the same check.
@@ -35,8 +36,12 @@ the same function runs in the in-process engine (:class:`SafePolicy`) and in the
 
 Parameter facade (RVO2 style; SI units):
 
-* ``horizon`` (s, in (0, 10], default 2): how far ahead the proposed command must stay clear.
+* ``horizon`` (s, in (0, 10], default 2): how far ahead the proposed command must stay clear of static
+  obstacles and stopped robots; ``agent_horizon`` (s, in (0, horizon], default 2): of moving robots.
 * ``margin`` (m, in [0, 1], default 0.05): clearance kept beyond the sum of the radii.
+* ``speed_weight`` (in [0.1, 10], default 1): a speed step against a heading step when ranking actions.
+* ``handover`` (``static`` | ``always`` | ``never``, default ``static``): when ORCA is asked before the
+  nearest action (step 2).
 """
 
 from __future__ import annotations
