@@ -23,6 +23,8 @@ import time
 
 import numpy as np
 import onnxruntime as ort
+from bench_decision import _stats  # noqa: E402  (bench/ is on the path when a benchmark runs)
+from bench_decision import _time as _time_calls  # noqa: E402
 
 from dmca.agent.ga3c_cadrl import MAX_OTHERS, Ga3cCadrlPolicy, ga3c_observation
 from dmca.sim_world.engine import BatchedEngine
@@ -30,21 +32,9 @@ from dmca.sim_world.scenarios import build
 from dmca.sim_world.sensing import SensingSpec
 
 
-def _stats(ns: list[int]) -> dict[str, float]:
-    a = np.asarray(ns, dtype=np.float64) / 1e3  # microseconds
-    return {"p50_us": round(float(np.percentile(a, 50)), 1), "p99_us": round(float(np.percentile(a, 99)), 1),
-            "mean_us": round(float(a.mean()), 1), "calls": int(a.size)}
-
-
 def _time(fn, calls: int, warmup: int = 200) -> dict[str, float]:
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(calls):
-        t0 = time.perf_counter_ns()
-        fn()
-        out.append(time.perf_counter_ns() - t0)
-    return _stats(out)
+    """Per-call latency statistics of ``fn`` (the timing loop of bench_decision.py)."""
+    return _stats(_time_calls(fn, calls, warmup))
 
 
 def main() -> None:

@@ -134,6 +134,8 @@ def _is_safe(
     nb_is_agent: np.ndarray, horizon: float, agent_horizon: float, margin: float, dt: float, tol: float,
     static_only: bool = False,
 ) -> bool:  # fmt: skip
+    # the velocity the command gives: the unicycle rule of sim_world.dynamics.unicycle_step (turn, then move),
+    # written out here because a compiled kernel cannot call the numpy version
     psi = heading[i] + dpsi
     c = math.cos(psi)
     s = math.sin(psi)

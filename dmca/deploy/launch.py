@@ -362,8 +362,12 @@ def check_capacity(n: int, force: bool = False, available_mb: float | None = Non
 
 
 def _exit_text(rc: int) -> str:
-    return f"signal {signal.Signals(-rc).name}" if rc < 0 and -rc in signal.Signals._value2member_map_ else \
-        f"exit status {rc}"
+    if rc < 0:
+        try:
+            return f"signal {signal.Signals(-rc).name}"
+        except ValueError:
+            pass
+    return f"exit status {rc}"
 
 
 def run(args: argparse.Namespace) -> int:
